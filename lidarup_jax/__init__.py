@@ -1,0 +1,1 @@
+"""lidarup-jax: fast LiDAR upsampling with conditional diffusion models."""

@@ -1,0 +1,365 @@
+"""Static configuration: frozen, hashable dataclasses and the paper's named configs.
+
+Every dataclass here is immutable and hashable so that it can be a static argument of
+`jax.jit` (or static pytree auxiliary data). Nothing here holds arrays.
+
+Named configurations (``load_config(name)``):
+
+* ``"a"`` … ``"j"`` — the paper's Table I (R2DM config H network at 64×1024, trained with
+  the listed mask families; evaluation is 4× upsampling unless stated).
+* ``"tiny"`` — a CPU-sized network of the same structure that trains at native 64-row
+  resolution on azimuth crops and runs at full 64×1024 width.
+* ``"r2dm"`` — R2DM's unconditional model (loss over all valid pixels), for the RePaint
+  baseline.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+__all__ = [
+    "ImageSpec",
+    "ModelConfig",
+    "DiffusionConfig",
+    "MaskConfig",
+    "TrainConfig",
+    "Config",
+    "CONFIG_NAMES",
+    "load_config",
+    "config_to_dict",
+    "config_from_dict",
+]
+
+MASK_FAMILIES = ("simple", "jitter", "pepper", "upsample")
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    """Range-image geometry ("spherical" projection of R2DM).
+
+    Attributes:
+      height, width: image size in pixels (rows = elevation, columns = azimuth).
+      elevation_top_deg: elevation of row 0's upper edge in degrees (linear table).
+      elevation_bottom_deg: elevation of the last row's lower edge in degrees.
+      beam_elevations_deg: optional per-row elevation table (degrees, top row first) for
+        sensors with non-uniform beams; ``None`` means the linear table.
+      min_depth, max_depth: valid range interval in metres (inclusive).
+    """
+
+    height: int = 64
+    width: int = 1024
+    elevation_top_deg: float = 3.0
+    elevation_bottom_deg: float = -25.0
+    beam_elevations_deg: Optional[tuple[float, ...]] = None
+    min_depth: float = 1.45
+    max_depth: float = 80.0
+
+    def __post_init__(self):
+        if self.height <= 0 or self.width <= 0:
+            raise ValueError(f"ImageSpec: height and width must be positive, got {self.height}x{self.width}")
+        if not self.elevation_top_deg > self.elevation_bottom_deg:
+            raise ValueError("ImageSpec: elevation_top_deg must exceed elevation_bottom_deg")
+        if not 0 <= self.min_depth < self.max_depth:
+            raise ValueError("ImageSpec: need 0 <= min_depth < max_depth")
+        if self.beam_elevations_deg is not None and len(self.beam_elevations_deg) != self.height:
+            raise ValueError(
+                f"ImageSpec: beam_elevations_deg has {len(self.beam_elevations_deg)} entries, height is {self.height}"
+            )
+
+    @property
+    def fov_deg(self) -> float:
+        return self.elevation_top_deg - self.elevation_bottom_deg
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """R2DM Efficient U-Net hyper-parameters (defaults = R2DM config H).
+
+    Attributes:
+      data_channels: channels of the range image (depth, reflectance) = 2.
+      base_channels: width of level 1; level k has base_channels * channel_multipliers[k].
+      channel_multipliers: one entry per resolution level (level 1 does not downsample).
+      num_res_blocks: residual blocks per level.
+      attention_levels: per level, whether that level has self-attention (R2DM: lowest only).
+      num_groups: GroupNorm groups; gn_eps: GroupNorm epsilon.
+      num_heads: self-attention heads.
+      coord_encoding: "fourier" (R2DM's spherical Fourier features) or "none".
+      circular_padding: pad circularly along width (azimuth) in every conv / resampling.
+      dropout: dropout rate inside residual blocks (R2DM: 0; only 0 is supported).
+      compute_dtype: "float32" or "bfloat16" (params stay float32).
+    """
+
+    data_channels: int = 2
+    base_channels: int = 64
+    channel_multipliers: tuple[int, ...] = (1, 2, 4, 8)
+    num_res_blocks: int = 3
+    attention_levels: tuple[bool, ...] = (False, False, False, True)
+    num_groups: int = 8
+    gn_eps: float = 1e-6
+    num_heads: int = 8
+    coord_encoding: str = "fourier"
+    circular_padding: bool = True
+    dropout: float = 0.0
+    compute_dtype: str = "float32"
+
+    def __post_init__(self):
+        if len(self.attention_levels) != len(self.channel_multipliers):
+            raise ValueError("ModelConfig: attention_levels needs one entry per channel multiplier")
+        if self.coord_encoding not in ("fourier", "none"):
+            raise ValueError(f"ModelConfig: unknown coord_encoding {self.coord_encoding!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"ModelConfig: compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
+        for m in self.channel_multipliers:
+            if (self.base_channels * m) % self.num_groups:
+                raise ValueError("ModelConfig: every level's channels must be divisible by num_groups")
+        if self.dropout != 0.0:
+            raise ValueError("ModelConfig: only dropout=0 is supported (as in R2DM config H)")
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.channel_multipliers)
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Continuous-time diffusion (VDM-style) with a cosine log-SNR schedule.
+
+    Attributes:
+      logsnr_min, logsnr_max: log-SNR bounds; t_min = atan(exp(-logsnr_max/2)),
+        t_max = atan(exp(-logsnr_min/2)) so that lambda(0) = logsnr_max, lambda(1) = logsnr_min.
+      min_snr_gamma: gamma of the min-SNR loss weight min(SNR, gamma)/SNR (None: no weighting).
+      weight_mode: "batch_mean" (the authors' code: mean(loss) * mean(weight), a quirk of
+        broadcasting) or "per_sample" (min-SNR as intended).
+      clip_x0: clamp the predicted clean image to [-1, 1] in the sampler.
+      sampler: "ancestral" (the code's default) or "ddim".
+    """
+
+    logsnr_min: float = -15.0
+    logsnr_max: float = 15.0
+    min_snr_gamma: Optional[float] = 5.0
+    weight_mode: str = "batch_mean"
+    clip_x0: bool = True
+    sampler: str = "ancestral"
+
+    def __post_init__(self):
+        if self.weight_mode not in ("batch_mean", "per_sample"):
+            raise ValueError(f"DiffusionConfig: unknown weight_mode {self.weight_mode!r}")
+        if self.sampler not in ("ancestral", "ddim"):
+            raise ValueError(f"DiffusionConfig: unknown sampler {self.sampler!r}")
+        if not self.logsnr_min < self.logsnr_max:
+            raise ValueError("DiffusionConfig: logsnr_min must be below logsnr_max")
+
+    @property
+    def t_min(self) -> float:
+        return math.atan(math.exp(-0.5 * self.logsnr_max))
+
+    @property
+    def t_max(self) -> float:
+        return math.atan(math.exp(-0.5 * self.logsnr_min))
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    """Training masks (m = 1 on pixels to generate).
+
+    Attributes:
+      families: mask families mixed during training, from "simple", "jitter", "pepper",
+        "upsample". An empty tuple means unconditional training (R2DM: m = 1 everywhere).
+      upsample_factors: row-upsampling factors k; rows 0, k, 2k, ... are kept.
+      simple_p: range of the per-row masking probability of simple lines.
+      jitter_start_p: range of the per-row start probability of jitter lines.
+      jitter_thickness: (min, max) thickness of a jitter line in rows.
+      pepper_p: range of the per-pixel masking probability of pepper noise.
+      mixing: "per_batch" (the code: one family per batch) or "per_sample".
+    """
+
+    families: tuple[str, ...] = ("upsample",)
+    upsample_factors: tuple[int, ...] = (4,)
+    simple_p: tuple[float, float] = (0.1, 0.8)
+    jitter_start_p: tuple[float, float] = (0.1, 0.4)
+    jitter_thickness: tuple[int, int] = (1, 2)
+    pepper_p: tuple[float, float] = (0.1, 0.8)
+    mixing: str = "per_batch"
+
+    def __post_init__(self):
+        for f in self.families:
+            if f not in MASK_FAMILIES:
+                raise ValueError(f"MaskConfig: unknown mask family {f!r}; known: {MASK_FAMILIES}")
+        if "upsample" in self.families and not self.upsample_factors:
+            raise ValueError("MaskConfig: upsample family needs at least one factor")
+        if any(k < 1 for k in self.upsample_factors):
+            raise ValueError("MaskConfig: upsample factors must be >= 1")
+        if self.mixing not in ("per_batch", "per_sample"):
+            raise ValueError(f"MaskConfig: unknown mixing {self.mixing!r}")
+
+    @property
+    def unconditional(self) -> bool:
+        return len(self.families) == 0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser and loop settings (defaults = R2DM config H).
+
+    Attributes:
+      batch_size: global batch size.
+      learning_rate: peak learning rate of AdamW.
+      adam_b1, adam_b2, adam_eps, weight_decay: AdamW hyper-parameters.
+      warmup_steps: linear warm-up length; total_steps: end of the cosine decay to 0.
+      grad_clip_norm: global gradient-norm clipping threshold (None: no clipping).
+      ema_decay, ema_every, ema_start: EMA of weights, updated every `ema_every` steps after
+        `ema_start` (before that the EMA copies the weights).
+      crop_width: train on random azimuth crops of this many columns (None: full width).
+      checkpoint_every, log_every, keep_checkpoints: loop bookkeeping.
+    """
+
+    batch_size: int = 8
+    learning_rate: float = 1e-4
+    adam_b1: float = 0.9
+    adam_b2: float = 0.99
+    adam_eps: float = 1e-8
+    weight_decay: float = 0.0
+    warmup_steps: int = 10_000
+    total_steps: int = 300_000
+    grad_clip_norm: Optional[float] = 1.0
+    ema_decay: float = 0.995
+    ema_every: int = 10
+    ema_start: int = 10_000
+    crop_width: Optional[int] = None
+    checkpoint_every: int = 5_000
+    log_every: int = 100
+    keep_checkpoints: int = 3
+
+    def __post_init__(self):
+        if self.batch_size < 1:
+            raise ValueError("TrainConfig: batch_size must be >= 1")
+        if self.total_steps < 1 or self.warmup_steps < 0:
+            raise ValueError("TrainConfig: total_steps must be >= 1 and warmup_steps >= 0")
+
+
+@dataclass(frozen=True)
+class Config:
+    """A complete experiment: image geometry, network, diffusion, masks, training.
+
+    Attributes:
+      name: configuration name.
+      eval_ratio: the row-upsampling ratio this config is evaluated at (paper: 4).
+      sample_steps: default number of sampling steps (paper: 8).
+    """
+
+    name: str = "c"
+    image: ImageSpec = field(default_factory=ImageSpec)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    masks: MaskConfig = field(default_factory=MaskConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval_ratio: int = 4
+    sample_steps: int = 8
+
+    def __post_init__(self):
+        levels = self.model.num_levels
+        factor = 2 ** (levels - 1)
+        width = self.train.crop_width or self.image.width
+        for what, n in (("height", self.image.height), ("width", self.image.width), ("crop_width", width)):
+            if n % factor:
+                raise ValueError(f"Config {self.name!r}: image {what} {n} must be divisible by {factor} ({levels} levels)")
+        if self.train.crop_width is not None and self.train.crop_width > self.image.width:
+            raise ValueError("Config: crop_width exceeds image width")
+
+
+def _paper(name: str, families: tuple[str, ...], factors: tuple[int, ...]) -> Config:
+    return Config(name=name, masks=MaskConfig(families=families, upsample_factors=factors))
+
+
+def _tiny() -> Config:
+    return Config(
+        name="tiny",
+        model=ModelConfig(
+            base_channels=16,
+            channel_multipliers=(1, 2, 4, 4),
+            num_res_blocks=1,
+            attention_levels=(False, False, False, True),
+            num_heads=4,
+        ),
+        train=TrainConfig(
+            batch_size=8,
+            learning_rate=1e-3,
+            warmup_steps=50,
+            total_steps=600,
+            ema_decay=0.99,
+            ema_every=1,
+            ema_start=50,
+            crop_width=128,
+            checkpoint_every=100,
+            log_every=10,
+        ),
+    )
+
+
+_FACTORIES = {
+    "a": lambda: _paper("a", ("upsample",), (2, 4, 8)),
+    "b": lambda: _paper("b", ("upsample",), (2,)),
+    "c": lambda: _paper("c", ("upsample",), (4,)),
+    "d": lambda: _paper("d", ("upsample",), (8,)),
+    "e": lambda: _paper("e", ("simple", "jitter", "pepper", "upsample"), (4,)),
+    "f": lambda: _paper("f", ("simple", "jitter", "pepper", "upsample"), (2, 4, 8)),
+    "g": lambda: _paper("g", ("simple", "pepper", "upsample"), (4,)),
+    "h": lambda: _paper("h", ("simple", "jitter", "upsample"), (4,)),
+    "i": lambda: _paper("i", ("jitter", "upsample"), (4,)),
+    # J is C trained on KITTI-360 + KITTI raw + SynLiDAR: the difference is the data.
+    "j": lambda: _paper("j", ("upsample",), (4,)),
+    "r2dm": lambda: Config(name="r2dm", masks=MaskConfig(families=(), upsample_factors=(4,))),
+    "tiny": _tiny,
+}
+
+CONFIG_NAMES = tuple(_FACTORIES)
+
+
+def load_config(name: str, **overrides) -> Config:
+    """Return the named configuration.
+
+    Args:
+      name: one of ``CONFIG_NAMES`` (case-insensitive).
+      **overrides: top-level fields to replace (e.g. ``train=TrainConfig(...)``).
+
+    Raises:
+      ValueError: for an unknown name, listing the known ones.
+    """
+    key = str(name).strip().lower()
+    if key not in _FACTORIES:
+        raise ValueError(f"unknown config {name!r}; known configs: {', '.join(CONFIG_NAMES)}")
+    cfg = _FACTORIES[key]()
+    return replace(cfg, **overrides) if overrides else cfg
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """Plain JSON-serialisable dict of a Config (tuples become lists)."""
+    return dataclasses.asdict(cfg)
+
+
+def _tuplify(value):
+    if isinstance(value, list):
+        return tuple(_tuplify(v) for v in value)
+    return value
+
+
+def config_from_dict(d: dict) -> Config:
+    """Inverse of `config_to_dict`; unknown keys raise a ValueError naming them."""
+    parts = {"image": ImageSpec, "model": ModelConfig, "diffusion": DiffusionConfig, "masks": MaskConfig, "train": TrainConfig}
+    kwargs = {}
+    known = {f.name for f in dataclasses.fields(Config)}
+    for k, v in d.items():
+        if k not in known:
+            raise ValueError(f"config: unknown field {k!r}")
+        if k in parts:
+            sub_known = {f.name for f in dataclasses.fields(parts[k])}
+            bad = set(v) - sub_known
+            if bad:
+                raise ValueError(f"config.{k}: unknown field(s) {sorted(bad)}")
+            kwargs[k] = parts[k](**{kk: _tuplify(vv) for kk, vv in v.items()})
+        else:
+            kwargs[k] = v
+    return Config(**kwargs)
