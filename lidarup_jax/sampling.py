@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lidarup_jax import diffusion
-from lidarup_jax.model import denoise
+from lidarup_jax.model import denoise_cached, precompute_coord_term
 from lidarup_jax.params import ModelParams
 
 __all__ = [
@@ -99,10 +99,11 @@ def sample_inpaint(params: ModelParams, x_known, mask, key, *, steps: int):
     k_init, k_loop = jax.random.split(key)
     x = jnp.where(generate, jax.random.normal(k_init, x_known.shape, jnp.float32), x_known)
     batch = x_known.shape[0]
+    coord_term = precompute_coord_term(params)  # loop-invariant: computed once, outside the scan
 
     def body(x, inputs):
         logsnr_t, logsnr_s, k = inputs
-        eps = denoise(params, x, jnp.full((batch,), logsnr_t))
+        eps = denoise_cached(params, coord_term, x, jnp.full((batch,), logsnr_t))
         x = step_fn(x, eps, logsnr_t, logsnr_s, jax.random.normal(k, x.shape, jnp.float32), cfg.clip_x0)
         return jnp.where(generate, x, x_known), None
 
@@ -229,10 +230,11 @@ def sample_repaint(params: ModelParams, x_known, mask, key, *, steps: int, resam
     batch = x_known.shape[0]
     k_init, k_loop = jax.random.split(key)
     x = jax.random.normal(k_init, x_known.shape, jnp.float32)
+    coord_term = precompute_coord_term(params)
 
     def down(x, lam_t, lam_s, k):
         k_net, k_known = jax.random.split(k)
-        eps = denoise(params, x, jnp.full((batch,), lam_t))
+        eps = denoise_cached(params, coord_term, x, jnp.full((batch,), lam_t))
         x_unknown = diffusion.ancestral_step(
             x, eps, lam_t, lam_s, jax.random.normal(k_net, x.shape, jnp.float32), cfg.clip_x0
         )

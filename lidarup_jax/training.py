@@ -166,8 +166,8 @@ def loss_and_metrics(weights, state: TrainState, images, key):
         mask = sample_masks(k_mask, cfg.masks, batch, height, width)
         x_t = jnp.where(mask[..., None] > 0.5, x_t, images)
         loss_mask = mask
-    params = ModelParams(weights=weights, coords=coords, config=cfg)
-    eps_hat = denoise(params, x_t, logsnr)
+    params = ModelParams(weights=weights, coords=state.coords, config=cfg)
+    eps_hat = denoise(params, x_t, logsnr, coords=coords)
     loss, _ = masked_eps_loss(eps_hat, noise, loss_mask, logsnr, cfg)
     return loss, {"loss": loss, "masked_fraction": jnp.mean(loss_mask)}
 
@@ -198,7 +198,7 @@ def train_step(state: TrainState, images):
     updates, opt_state = optimizer.update(grads, state.opt_state, state.weights)
     weights = optax.apply_updates(state.weights, updates)
     new_step = state.step + 1
-    metrics = dict(metrics, grad_norm=optax.global_norm(grads), learning_rate=learning_rate_schedule(state.config.train)(state.step))
+    metrics = dict(metrics, grad_norm=optax.tree.norm(grads), learning_rate=learning_rate_schedule(state.config.train)(state.step))
     new_state = state.replace(
         step=new_step,
         weights=weights,

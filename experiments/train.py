@@ -1,0 +1,240 @@
+"""Train a conditional LiDAR-upsampling diffusion model.
+
+Examples::
+
+    # CPU smoke run on the built-in procedural scenes (about 15 minutes on 2 cores)
+    python -m experiments.train --config tiny
+
+    # the paper's headline model on a directory of KITTI-format .bin scans
+    python -m experiments.train --config c --data-dir /data/kitti360/data_3d_raw --workdir runs/c
+
+    # on a prepared TFDS dataset (see `python -m lidarup_jax.data.prepare`)
+    python -m experiments.train --config c --dataset kitti360 --data-dir /data/tfds
+
+A run resumes from the latest checkpoint in --workdir. SIGTERM (preemption) saves a
+checkpoint before exiting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+DATASETS = ("synthetic", "bin", "kitti360", "kitti_raw", "semantickitti", "synlidar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lidarup_jax.config import CONFIG_NAMES
+
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.train",
+        description="Train a conditional diffusion model for LiDAR range-image upsampling.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--config", default="tiny", help=f"configuration name: {', '.join(CONFIG_NAMES)}")
+    p.add_argument(
+        "--dataset",
+        default=None,
+        choices=DATASETS,
+        help="data source; default: 'bin' when --data-dir is given, else the built-in 'synthetic' scene generator",
+    )
+    p.add_argument("--data-dir", default=None, help="directory of KITTI .bin scans, or the prepared TFDS data dir")
+    p.add_argument("--workdir", default=None, help="checkpoints and logs (default runs/<config>); resumes if it has checkpoints")
+    p.add_argument("--steps", type=int, default=None, help="total optimiser steps (default: the config's)")
+    p.add_argument("--batch-size", type=int, default=None, help="global batch size (default: the config's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, masks, noise and data order")
+    p.add_argument("--learning-rate", type=float, default=None, help="peak learning rate (default: the config's)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default: the config's)")
+    p.add_argument("--log-every", type=int, default=None, help="steps between log lines (default: the config's)")
+    p.add_argument("--synthetic-scans", type=int, default=512, help="size of the synthetic training pool (cached in memory)")
+    p.add_argument("--eval-scans", type=int, default=4, help="held-out scans for the final 4x score (0: skip)")
+    p.add_argument("--eval-steps", type=int, default=8, help="sampling steps for the final score")
+    p.add_argument("--skip-bad", action="store_true", help="skip and count unreadable scans instead of stopping")
+    p.add_argument("--num-threads", type=int, default=2, help="input-pipeline threads")
+    return p
+
+
+def _override_train(config, args):
+    from lidarup_jax.config import TrainConfig
+
+    changes = {}
+    if args.steps is not None:
+        if args.steps < 1:
+            raise SystemExit("--steps must be >= 1")
+        changes["total_steps"] = args.steps
+        if config.train.warmup_steps >= args.steps:
+            changes["warmup_steps"] = max(0, args.steps // 10)
+            changes["ema_start"] = min(config.train.ema_start, max(0, args.steps // 10))
+    for field_name, value in (
+        ("batch_size", args.batch_size),
+        ("learning_rate", args.learning_rate),
+        ("checkpoint_every", args.checkpoint_every),
+        ("log_every", args.log_every),
+    ):
+        if value is not None:
+            changes[field_name] = value
+    train = dataclasses.replace(config.train, **changes) if changes else config.train
+    return dataclasses.replace(config, train=TrainConfig(**dataclasses.asdict(train)))
+
+
+def build_source(args, config):
+    """The training source and a description (and a held-out eval source or None)."""
+    from lidarup_jax.data import sources
+
+    on_error = "skip" if args.skip_bad else "raise"
+    dataset = args.dataset or ("bin" if args.data_dir else "synthetic")
+    if dataset == "synthetic":
+        train = sources.CachedSource(sources.SyntheticSource(args.synthetic_scans, seed=1 + args.seed, image_spec=config.image))
+        held_out = sources.SyntheticSource(max(args.eval_scans, 1), seed=1_000 + args.seed, image_spec=config.image)
+        return train, f"built-in synthetic scenes ({args.synthetic_scans} scans, cached)", held_out
+    if args.data_dir is None:
+        raise SystemExit(f"--dataset {dataset} needs --data-dir")
+    if dataset == "bin":
+        src = sources.BinDirectorySource(args.data_dir, config.image, on_error=on_error)
+        return src, f"{len(src)} .bin scans under {args.data_dir}", None
+    src = sources.TfdsSource(dataset, args.data_dir, "train", on_error=on_error)
+    try:
+        held_out = sources.TfdsSource(dataset, args.data_dir, "test", on_error=on_error)
+    except Exception:  # a dataset without a test split
+        held_out = None
+    return src, f"{dataset} train split ({len(src)} scans) from {args.data_dir}", held_out
+
+
+def _final_score(params, held_out, args, log):
+    """4x upsampling score of the trained model vs bilinear interpolation (masked protocol)."""
+    import jax
+    import numpy as np
+
+    from lidarup_jax import baselines, metrics
+    from lidarup_jax.sampling import upsample
+
+    n = min(args.eval_scans, len(held_out))
+    gt = np.stack([held_out[i]["image"] for i in range(n)])
+    ratio = params.config.eval_ratio
+    sparse = gt[:, ::ratio]
+    t0 = time.perf_counter()
+    ours = np.asarray(upsample(params, sparse, steps=args.eval_steps, key=jax.random.key(args.seed)))
+    t_ours = time.perf_counter() - t0
+    bil = np.asarray(baselines.interpolate_rows(sparse, ratio, "bilinear"))
+    mask = np.broadcast_to((np.arange(gt.shape[1]) % ratio != 0)[None, :, None], gt.shape[:3])
+    spec = params.config.image
+    m_ours = metrics.image_metrics(ours, gt, mask, spec, protocol="masked")
+    m_bil = metrics.image_metrics(bil, gt, mask, spec, protocol="masked")
+    log(
+        f"4x upsampling on {n} held-out scans (protocol 'masked', {args.eval_steps} steps, {t_ours:.1f} s): "
+        f"depth MAE ours {m_ours['depth_mae']:.3f} m vs bilinear {m_bil['depth_mae']:.3f} m "
+        f"(ratio {m_ours['depth_mae'] / max(m_bil['depth_mae'], 1e-12):.2f}); "
+        f"reflectance MAE ours {m_ours['reflectance_mae']:.4f} vs bilinear {m_bil['reflectance_mae']:.4f}"
+    )
+    return {"ours": m_ours, "bilinear": m_bil, "scans": n, "steps": args.eval_steps}
+
+
+def run(args) -> dict:
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from lidarup_jax.checkpoint import TrainCheckpointer
+    from lidarup_jax.config import load_config
+    from lidarup_jax.data.pipeline import make_train_iterator
+    from lidarup_jax.training import init_train_state, jit_train_step
+
+    try:
+        config = _override_train(load_config(args.config), args)
+    except ValueError as exc:
+        raise SystemExit(str(exc))
+    workdir = Path(args.workdir or f"runs/{config.name}")
+    workdir.mkdir(parents=True, exist_ok=True)
+    log_path = workdir / "train_log.jsonl"
+
+    def log(msg):
+        tqdm.write(msg)
+
+    source, description, held_out = build_source(args, config)
+    tc = config.train
+    log(f"config {config.name!r}: {config.image.height}x{config.image.width}, base {config.model.base_channels}, "
+        f"batch {tc.batch_size}, {tc.total_steps} steps; data: {description}; workdir {workdir}")
+
+    state = init_train_state(config, jax.random.key(args.seed))
+    iterator = make_train_iterator(source, batch_size=tc.batch_size, seed=args.seed, num_threads=args.num_threads)
+    ckpt = TrainCheckpointer(workdir / "checkpoints", keep=tc.keep_checkpoints)
+    restored = ckpt.restore_latest(state, log=log)
+    if restored is not None:
+        state, data_state, step = restored
+        if data_state is not None:
+            iterator.set_state(data_state)
+        log(f"resumed from step {step} in {ckpt.directory}")
+    start_step = int(state.step)
+
+    stop = {"signal": None}
+
+    def on_signal(signum, frame):
+        stop["signal"] = signum
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+    step_fn = jit_train_step()
+    losses, step_times = [], []
+    t_start = time.perf_counter()
+    try:
+        with open(log_path, "a") as log_file, tqdm(
+            total=tc.total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True, file=sys.stdout
+        ) as bar:
+            step = start_step
+            while step < tc.total_steps:
+                batch = next(iterator)
+                t0 = time.perf_counter()
+                state, metrics = step_fn(state, batch["image"])
+                loss = float(metrics["loss"])  # blocks: step time is honest
+                step_times.append(time.perf_counter() - t0)
+                step += 1
+                if not math.isfinite(loss):
+                    raise SystemExit(f"loss became {loss} at step {step}; last good checkpoint in {ckpt.directory}")
+                losses.append(loss)
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4f}")
+                if step % tc.log_every == 0 or step == tc.total_steps:
+                    rec = {k: float(v) for k, v in metrics.items()}
+                    rec.update(step=step, step_time=float(np.median(step_times[-tc.log_every:])))
+                    log_file.write(json.dumps(rec) + "\n")
+                    log_file.flush()
+                if step % tc.checkpoint_every == 0 or step == tc.total_steps or stop["signal"] is not None:
+                    ckpt.save(state, data_state=iterator.get_state(), metrics={"loss": loss})
+                if stop["signal"] is not None:
+                    log(f"received signal {stop['signal']}: checkpoint saved at step {step}; exiting")
+                    ckpt.close()
+                    raise SystemExit(0)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    ckpt.close()
+    wall = time.perf_counter() - t_start
+    summary = {"config": config.name, "workdir": str(workdir), "checkpoint": str(ckpt.directory), "final_step": int(state.step)}
+    log("")
+    log(f"done: {int(state.step)} steps in {wall / 60:.1f} min; checkpoint (EMA weights) in {ckpt.directory}")
+    if losses:
+        k = max(1, len(losses) // 10)
+        first, last = float(np.mean(losses[:k])), float(np.mean(losses[-k:]))
+        steady = step_times[1:] or step_times
+        summary.update(loss_first=first, loss_last=last, median_step_s=float(np.median(steady)))
+        log(f"loss fell from {first:.4f} (first {k} steps) to {last:.4f} (last {k} steps); "
+            f"median step time {np.median(steady):.3f} s at batch {tc.batch_size}")
+    if held_out is not None and args.eval_scans > 0:
+        summary["score"] = _final_score(state.model_params(ema=True), held_out, args, log)
+    log(f"use it: lidarup upsample SCAN.bin -o out/ --checkpoint {ckpt.directory}")
+    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    run(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
