@@ -124,12 +124,16 @@ def _final_score(params, held_out, args, log):
     bil = np.asarray(baselines.interpolate_rows(sparse, ratio, "bilinear"))
     mask = np.broadcast_to((np.arange(gt.shape[1]) % ratio != 0)[None, :, None], gt.shape[:3])
     spec = params.config.image
-    m_ours = metrics.image_metrics(ours, gt, mask, spec, protocol="masked")
-    m_bil = metrics.image_metrics(bil, gt, mask, spec, protocol="masked")
+
+    def score(pred):
+        m = metrics.image_errors(pred, gt, mask, spec, protocol="masked")
+        return {k.split("/", 1)[1]: float(v) for k, v in m.items()}
+
+    m_ours, m_bil = score(ours), score(bil)
     log(
         f"4x upsampling on {n} held-out scans (protocol 'masked', {args.eval_steps} steps, {t_ours:.1f} s): "
-        f"depth MAE ours {m_ours['depth_mae']:.3f} m vs bilinear {m_bil['depth_mae']:.3f} m "
-        f"(ratio {m_ours['depth_mae'] / max(m_bil['depth_mae'], 1e-12):.2f}); "
+        f"depth MAE ours {m_ours['depth_mae_m']:.3f} m vs bilinear {m_bil['depth_mae_m']:.3f} m "
+        f"(ratio {m_ours['depth_mae_m'] / max(m_bil['depth_mae_m'], 1e-12):.2f}); "
         f"reflectance MAE ours {m_ours['reflectance_mae']:.4f} vs bilinear {m_bil['reflectance_mae']:.4f}"
     )
     return {"ours": m_ours, "bilinear": m_bil, "scans": n, "steps": args.eval_steps}

@@ -23,6 +23,7 @@ from lidarup_jax.params import ModelParams
 
 __all__ = [
     "DEFAULT_KEY_SEED",
+    "per_sample_keys",
     "upsample",
     "inpaint",
     "repaint",
@@ -30,6 +31,9 @@ __all__ = [
     "sample_inpaint",
     "sample_repaint",
     "validate_image",
+    "upsample_samples",
+    "summarize_samples",
+    "filter_uncertain",
 ]
 
 DEFAULT_KEY_SEED = 0  # `key=None` means jax.random.key(DEFAULT_KEY_SEED): deterministic by default
@@ -37,6 +41,29 @@ DEFAULT_KEY_SEED = 0  # `key=None` means jax.random.key(DEFAULT_KEY_SEED): deter
 
 def _default_key(key):
     return jax.random.key(DEFAULT_KEY_SEED) if key is None else key
+
+
+def per_sample_keys(key, batch: int):
+    """(B,) keys for a batch: sample b uses `jax.random.fold_in(key, b)`.
+
+    `key` may be one key (or None for the default) or already a (B,) key array, which is
+    returned unchanged. Because sample b's noise depends only on (key, b), results do not
+    change when a batch is padded or split across devices, and a user can reproduce sample b
+    alone by passing ``keys[b:b+1]``.
+    """
+    key = _default_key(key)
+    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # legacy uint32 key data, (2,) or (B, 2)
+        key = jax.random.wrap_key_data(jnp.asarray(key, jnp.uint32))
+    if key.ndim == 1:
+        if key.shape[0] != batch:
+            raise ValueError(f"key: got {key.shape[0]} per-sample keys for a batch of {batch}")
+        return key
+    return jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(batch))
+
+
+def _noise(keys, counter, shape):
+    """Standard normal noise (B, *shape) with sample b drawn from fold_in(keys[b], counter)."""
+    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, counter), shape, jnp.float32))(keys)
 
 
 def validate_image(image, name: str, channels: int, width: int | None = None):
@@ -81,14 +108,14 @@ def _validate_steps(steps):
 
 
 @partial(jax.jit, static_argnames=("steps",))
-def sample_inpaint(params: ModelParams, x_known, mask, key, *, steps: int):
+def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int):
     """Jitted conditional reverse diffusion with in-loop mask blending.
 
     Args:
       params: the model bundle.
       x_known: (B, H, W, C) known image (values under mask = 1 are ignored).
       mask: (B, H, W) float/bool, 1 where pixels are generated.
-      key: PRNG key; steps: number of reverse steps (static).
+      keys: (B,) per-sample PRNG keys (see `per_sample_keys`); steps: reverse steps (static).
     Returns:
       (B, H, W, C) float32 sample; pixels with mask = 0 equal x_known exactly.
     """
@@ -96,18 +123,18 @@ def sample_inpaint(params: ModelParams, x_known, mask, key, *, steps: int):
     step_fn = diffusion.reverse_step(cfg)
     logsnr = diffusion.logsnr_schedule(diffusion.time_grid(steps), cfg)  # (steps + 1,)
     generate = mask[..., None] > 0.5  # (B, H, W, 1)
-    k_init, k_loop = jax.random.split(key)
-    x = jnp.where(generate, jax.random.normal(k_init, x_known.shape, jnp.float32), x_known)
+    shape = x_known.shape[1:]
+    x = jnp.where(generate, _noise(keys, 0, shape), x_known)
     batch = x_known.shape[0]
     coord_term = precompute_coord_term(params)  # loop-invariant: computed once, outside the scan
 
     def body(x, inputs):
-        logsnr_t, logsnr_s, k = inputs
+        logsnr_t, logsnr_s, counter = inputs
         eps = denoise_cached(params, coord_term, x, jnp.full((batch,), logsnr_t))
-        x = step_fn(x, eps, logsnr_t, logsnr_s, jax.random.normal(k, x.shape, jnp.float32), cfg.clip_x0)
+        x = step_fn(x, eps, logsnr_t, logsnr_s, _noise(keys, counter, shape), cfg.clip_x0)
         return jnp.where(generate, x, x_known), None
 
-    x, _ = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jax.random.split(k_loop, steps)))
+    x, _ = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jnp.arange(1, steps + 1)))
     return x
 
 
@@ -119,7 +146,8 @@ def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
       image: (H, W, 2) or (B, H, W, 2) normalised range image at the model's resolution.
       mask: (H, W) or (B, H, W), 1 = generate, 0 = keep (or a bool array).
       steps: reverse diffusion steps (the paper: 8).
-      key: PRNG key; default `jax.random.key(DEFAULT_KEY_SEED)`.
+      key: PRNG key (sample b uses fold_in(key, b)) or a (B,) array of per-sample keys;
+        default `jax.random.key(DEFAULT_KEY_SEED)`.
     Returns:
       An image of the input's shape.
     """
@@ -133,7 +161,7 @@ def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
         m = jnp.broadcast_to(m[None], x.shape[:3])
     if m.shape != x.shape[:3]:
         raise ValueError(f"mask: expected shape {x.shape[1:3]} or {x.shape[:3]}, got {tuple(m.shape)}")
-    out = sample_inpaint(params, x, m.astype(jnp.float32), _default_key(key), steps=steps)
+    out = sample_inpaint(params, x, m.astype(jnp.float32), per_sample_keys(key, x.shape[0]), steps=steps)
     return out[0] if single else out
 
 
@@ -167,15 +195,16 @@ def upsample(params: ModelParams, sparse_img, steps: int = 8, *, key=None, ratio
       sparse_img: (H/r, W, 2) or (B, H/r, W, 2) normalised low-resolution scan (channels depth,
         reflectance in [-1, 1]; invalid pixels -1), where H, W are the model's resolution.
       steps: reverse diffusion steps (the paper: 8).
-      key: PRNG key; default `jax.random.key(DEFAULT_KEY_SEED)`. Batched inputs draw independent
-        noise per sample from this one key.
+      key: PRNG key, default `jax.random.key(DEFAULT_KEY_SEED)`; sample b of a batch draws its
+        noise from fold_in(key, b), so results do not depend on how scans are batched. A (B,)
+        array of keys gives each sample its own.
       ratio: the row factor r (inferred from the shapes when None).
     Returns:
       (H, W, 2) or (B, H, W, 2); rows 0, r, 2r, ... equal the input bit for bit.
     """
     steps = _validate_steps(steps)
     dense, mask, single, _ = _dense_from_sparse(params, sparse_img, ratio)
-    out = sample_inpaint(params, dense, mask, _default_key(key), steps=steps)
+    out = sample_inpaint(params, dense, mask, per_sample_keys(key, dense.shape[0]), steps=steps)
     return out[0] if single else out
 
 
@@ -214,7 +243,7 @@ def repaint_schedule(steps: int = 32, resamples: int = 10, jump: int = 1):
 
 
 @partial(jax.jit, static_argnames=("steps", "resamples", "jump"))
-def sample_repaint(params: ModelParams, x_known, mask, key, *, steps: int, resamples: int, jump: int):
+def sample_repaint(params: ModelParams, x_known, mask, keys, *, steps: int, resamples: int, jump: int):
     """Jitted RePaint: unconditional reverse steps with the known part re-noised to the current
     level, plus forward re-noising jumps; one `lax.scan` over all transitions.
 
@@ -228,29 +257,26 @@ def sample_repaint(params: ModelParams, x_known, mask, key, *, steps: int, resam
     is_down = jnp.asarray(t_to < t_from)
     generate = mask[..., None] > 0.5
     batch = x_known.shape[0]
-    k_init, k_loop = jax.random.split(key)
-    x = jax.random.normal(k_init, x_known.shape, jnp.float32)
+    shape = x_known.shape[1:]
+    x = _noise(keys, 0, shape)
     coord_term = precompute_coord_term(params)
 
-    def down(x, lam_t, lam_s, k):
-        k_net, k_known = jax.random.split(k)
+    def down(x, lam_t, lam_s, counter):
         eps = denoise_cached(params, coord_term, x, jnp.full((batch,), lam_t))
-        x_unknown = diffusion.ancestral_step(
-            x, eps, lam_t, lam_s, jax.random.normal(k_net, x.shape, jnp.float32), cfg.clip_x0
-        )
-        x_known_s = diffusion.q_sample(x_known, lam_s, jax.random.normal(k_known, x.shape, jnp.float32))
+        x_unknown = diffusion.ancestral_step(x, eps, lam_t, lam_s, _noise(keys, 2 * counter, shape), cfg.clip_x0)
+        x_known_s = diffusion.q_sample(x_known, lam_s, _noise(keys, 2 * counter + 1, shape))
         return jnp.where(generate, x_unknown, x_known_s)
 
-    def up(x, lam_s, lam_t, k):
-        return diffusion.q_sample_from(x, lam_s, lam_t, jax.random.normal(k, x.shape, jnp.float32))
+    def up(x, lam_s, lam_t, counter):
+        return diffusion.q_sample_from(x, lam_s, lam_t, _noise(keys, 2 * counter, shape))
 
     def body(x, inputs):
-        lam_a, lam_b, down_flag, k = inputs
-        x = jax.lax.cond(down_flag, down, up, x, lam_a, lam_b, k)
+        lam_a, lam_b, down_flag, counter = inputs
+        x = jax.lax.cond(down_flag, down, up, x, lam_a, lam_b, counter)
         return x, None
 
     n = t_from.shape[0]
-    x, _ = jax.lax.scan(body, x, (lam_from, lam_to, is_down, jax.random.split(k_loop, n)))
+    x, _ = jax.lax.scan(body, x, (lam_from, lam_to, is_down, jnp.arange(1, n + 1)))
     return jnp.where(generate, x, x_known)
 
 
@@ -267,6 +293,78 @@ def repaint(params: ModelParams, sparse_img, steps: int = 32, resamples: int = 1
     steps = _validate_steps(steps)
     dense, mask, single, _ = _dense_from_sparse(params, sparse_img, ratio)
     out = sample_repaint(
-        params, dense, mask, _default_key(key), steps=steps, resamples=_validate_steps(resamples), jump=_validate_steps(jump)
+        params, dense, mask, per_sample_keys(key, dense.shape[0]), steps=steps, resamples=_validate_steps(resamples), jump=_validate_steps(jump)
     )
     return out[0] if single else out
+
+
+# --------------------------------------------------------------------------------------------
+# Uncertainty from several samples
+# --------------------------------------------------------------------------------------------
+
+
+def upsample_samples(params: ModelParams, sparse_img, steps: int = 8, num_samples: int = 4, *, key=None, ratio=None):
+    """K independent upsampled samples of each scan, drawn in ONE batched sampler call.
+
+    Args:
+      sparse_img: (H/r, W, 2) or (B, H/r, W, 2) as for `upsample`; num_samples: K >= 1.
+    Returns:
+      (K, B, H, W, 2) samples (B = 1 for a single image); known rows equal the input in all.
+    """
+    steps = _validate_steps(steps)
+    if int(num_samples) != num_samples or num_samples < 1:
+        raise ValueError(f"num_samples must be a positive integer, got {num_samples!r}")
+    dense, mask, _, _ = _dense_from_sparse(params, sparse_img, ratio)
+    k = int(num_samples)
+    b = dense.shape[0]
+    tiled = jnp.tile(dense, (k, 1, 1, 1))
+    # sample j of scan b uses fold_in(fold_in(key, b), j): independent of K's batching
+    keys = per_sample_keys(key, b)
+    keys = jax.vmap(lambda j: jax.vmap(lambda kb: jax.random.fold_in(kb, j))(keys))(jnp.arange(k)).reshape(-1)
+    out = sample_inpaint(params, tiled, jnp.tile(mask, (k, 1, 1)), keys, steps=steps)
+    return out.reshape((k, b) + dense.shape[1:])
+
+
+def summarize_samples(samples, spec):
+    """Mean image and per-pixel spread of K samples.
+
+    Args:
+      samples: (K, B, H, W, 2) normalised samples; spec: the model's ImageSpec.
+    Returns:
+      dict with "mean" (B, H, W, 2) — the mean of the normalised samples (a log-depth mean) —
+      and "depth_std_m" (B, H, W), the standard deviation of the samples' depth in metres
+      (0 on known pixels, where every sample is identical).
+    """
+    from lidarup_jax.projection import denormalize
+
+    samples = jnp.asarray(samples)
+    depth, _, _ = denormalize(samples, spec)
+    depth = jnp.asarray(depth)
+    identical = jnp.all(depth == depth[:1], axis=0)  # known pixels: exactly 0, not round-off
+    std = jnp.where(identical, 0.0, jnp.std(depth, axis=0))
+    return {"mean": jnp.where(identical[..., None], samples[0], jnp.mean(samples, axis=0)), "depth_std_m": std}
+
+
+def filter_uncertain(image, depth_std_m, max_std_m: float | None = None, max_relative_std: float | None = 0.05, spec=None):
+    """Mark pixels whose depth spread is large as invalid (-1 in both channels).
+
+    A pixel is dropped when its depth std exceeds `max_std_m` metres, or exceeds
+    `max_relative_std` times its (mean) depth; `spec` is needed for the relative test.
+    Known pixels have zero spread and are never dropped.
+
+    Args:
+      image: (B, H, W, 2) normalised (e.g. the mean of `summarize_samples`);
+      depth_std_m: (B, H, W). Returns (filtered image, dropped (B, H, W) bool).
+    """
+    image = jnp.asarray(image)
+    drop = jnp.zeros(image.shape[:-1], bool)
+    if max_std_m is not None:
+        drop = drop | (depth_std_m > max_std_m)
+    if max_relative_std is not None:
+        if spec is None:
+            raise ValueError("filter_uncertain: the relative threshold needs spec=")
+        from lidarup_jax.projection import denormalize
+
+        depth, _, _ = denormalize(image, spec)
+        drop = drop | (depth_std_m > max_relative_std * jnp.maximum(jnp.asarray(depth), 1e-6))
+    return jnp.where(drop[..., None], -1.0, image), drop

@@ -65,8 +65,8 @@ def test_traced_once_with_chex(micro_params):
     traced = jax.jit(chex.assert_max_traces(sampling.sample_inpaint.__wrapped__, n=1), static_argnames=("steps",))
     dense = jnp.zeros((1, 16, 64, 2))
     mask = jnp.ones((1, 16, 64))
-    traced(micro_params, dense, mask, jax.random.key(0), steps=2)
-    traced(micro_params, dense + 0.5, mask, jax.random.key(1), steps=2)
+    traced(micro_params, dense, mask, sampling.per_sample_keys(jax.random.key(0), 1), steps=2)
+    traced(micro_params, dense + 0.5, mask, sampling.per_sample_keys(jax.random.key(1), 1), steps=2)
 
 
 def test_inpaint_arbitrary_mask(micro_params):
@@ -115,3 +115,29 @@ def test_repaint_keeps_known_rows():
     out = np.asarray(sampling.repaint(params, sparse, steps=3, resamples=2))
     np.testing.assert_array_equal(out[:, ::4], sparse)
     assert np.all(np.isfinite(out))
+
+
+def test_results_do_not_depend_on_batching(micro_params):
+    sparse = _sparse(3, seed=4)
+    key = jax.random.key(9)
+    full = np.asarray(sampling.upsample(micro_params, sparse, steps=2, key=key))
+    keys = sampling.per_sample_keys(key, 3)
+    one = np.asarray(sampling.upsample(micro_params, sparse[2:3], steps=2, key=keys[2:3]))
+    np.testing.assert_allclose(one[0], full[2], atol=1e-5)
+    legacy = np.asarray(sampling.upsample(micro_params, sparse, steps=2, key=jax.random.key_data(key)))
+    np.testing.assert_array_equal(legacy, full)
+
+
+def test_samples_and_uncertainty_filter(micro_params):
+    sparse = _sparse(2, seed=5)
+    samples = sampling.upsample_samples(micro_params, sparse, steps=2, num_samples=3)
+    assert samples.shape == (3, 2, 16, 64, 2)
+    np.testing.assert_array_equal(np.asarray(samples[:, :, ::4]), np.broadcast_to(sparse, (3,) + sparse.shape))
+    assert not np.allclose(np.asarray(samples[0]), np.asarray(samples[1]))
+    summary = sampling.summarize_samples(samples, micro_params.config.image)
+    std = np.asarray(summary["depth_std_m"])
+    assert np.all(std[:, ::4] == 0) and std.max() > 0
+    filtered, dropped = sampling.filter_uncertain(summary["mean"], summary["depth_std_m"], max_std_m=float(np.median(std[std > 0])), max_relative_std=None)
+    dropped = np.asarray(dropped)
+    assert 0 < dropped.mean() < 1 and not dropped[:, ::4].any()
+    assert np.all(np.asarray(filtered)[dropped] == -1.0)
