@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-steps", type=int, default=8, help="sampling steps for the final score")
     p.add_argument("--skip-bad", action="store_true", help="skip and count unreadable scans instead of stopping")
     p.add_argument("--num-threads", type=int, default=2, help="input-pipeline threads")
+    g = p.add_argument_group("multi-host (JAX distributed runtime; see README)")
+    g.add_argument("--coordinator-address", default=None, help="host:port of process 0 (or LIDARUP_COORDINATOR_ADDRESS)")
+    g.add_argument("--num-processes", type=int, default=None, help="number of processes (or LIDARUP_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, default=None, help="this process's index (or LIDARUP_PROCESS_ID)")
     return p
 
 
@@ -144,13 +148,21 @@ def run(args) -> dict:
     import numpy as np
     from tqdm import tqdm
 
+    from lidarup_jax import parallel
     from lidarup_jax.checkpoint import TrainCheckpointer
     from lidarup_jax.config import load_config
     from lidarup_jax.data.pipeline import make_train_iterator
-    from lidarup_jax.training import init_train_state, jit_train_step
+    from lidarup_jax.training import init_train_state, train_step
 
     try:
         config = _override_train(load_config(args.config), args)
+    except ValueError as exc:
+        raise SystemExit(str(exc))
+    parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
+    main_process = parallel.is_main_process()
+    mesh = parallel.data_mesh()
+    try:
+        local_batch = parallel.process_batch_size(config.train.batch_size, mesh)
     except ValueError as exc:
         raise SystemExit(str(exc))
     workdir = Path(args.workdir or f"runs/{config.name}")
@@ -158,15 +170,24 @@ def run(args) -> dict:
     log_path = workdir / "train_log.jsonl"
 
     def log(msg):
-        tqdm.write(msg)
+        if main_process:
+            tqdm.write(msg)
 
     source, description, held_out = build_source(args, config)
     tc = config.train
     log(f"config {config.name!r}: {config.image.height}x{config.image.width}, base {config.model.base_channels}, "
-        f"batch {tc.batch_size}, {tc.total_steps} steps; data: {description}; workdir {workdir}")
+        f"batch {tc.batch_size}, {tc.total_steps} steps; data: {description}; workdir {workdir}; "
+        f"{mesh.devices.size} device(s) in {jax.process_count()} process(es)")
 
     state = init_train_state(config, jax.random.key(args.seed))
-    iterator = make_train_iterator(source, batch_size=tc.batch_size, seed=args.seed, num_threads=args.num_threads)
+    iterator = make_train_iterator(
+        source,
+        batch_size=local_batch,
+        seed=args.seed,
+        num_threads=args.num_threads,
+        shard_index=jax.process_index(),
+        shard_count=jax.process_count(),
+    )
     ckpt = TrainCheckpointer(workdir / "checkpoints", keep=tc.keep_checkpoints)
     restored = ckpt.restore_latest(state, log=log)
     if restored is not None:
@@ -175,6 +196,7 @@ def run(args) -> dict:
             iterator.set_state(data_state)
         log(f"resumed from step {step} in {ckpt.directory}")
     start_step = int(state.step)
+    state = parallel.place_state(state, mesh)
 
     stop = {"signal": None}
 
@@ -182,18 +204,19 @@ def run(args) -> dict:
         stop["signal"] = signum
 
     previous = signal.signal(signal.SIGTERM, on_signal)
-    step_fn = jit_train_step()
+    step_fn = parallel.jit_sharded_train_step(train_step, state, mesh)
     losses, step_times = [], []
     t_start = time.perf_counter()
     try:
         with open(log_path, "a") as log_file, tqdm(
-            total=tc.total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True, file=sys.stdout
+            total=tc.total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True, file=sys.stdout,
+            disable=not main_process,
         ) as bar:
             step = start_step
             while step < tc.total_steps:
                 batch = next(iterator)
                 t0 = time.perf_counter()
-                state, metrics = step_fn(state, batch["image"])
+                state, metrics = step_fn(state, parallel.global_batch_from_local(batch["image"], mesh))
                 loss = float(metrics["loss"])  # blocks: step time is honest
                 step_times.append(time.perf_counter() - t0)
                 step += 1
@@ -202,7 +225,7 @@ def run(args) -> dict:
                 losses.append(loss)
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss:.4f}")
-                if step % tc.log_every == 0 or step == tc.total_steps:
+                if main_process and (step % tc.log_every == 0 or step == tc.total_steps):
                     rec = {k: float(v) for k, v in metrics.items()}
                     rec.update(step=step, step_time=float(np.median(step_times[-tc.log_every:])))
                     log_file.write(json.dumps(rec) + "\n")
@@ -227,10 +250,11 @@ def run(args) -> dict:
         summary.update(loss_first=first, loss_last=last, median_step_s=float(np.median(steady)))
         log(f"loss fell from {first:.4f} (first {k} steps) to {last:.4f} (last {k} steps); "
             f"median step time {np.median(steady):.3f} s at batch {tc.batch_size}")
-    if held_out is not None and args.eval_scans > 0:
+    if held_out is not None and args.eval_scans > 0 and main_process:
         summary["score"] = _final_score(state.model_params(ema=True), held_out, args, log)
     log(f"use it: lidarup upsample SCAN.bin -o out/ --checkpoint {ckpt.directory}")
-    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if main_process:
+        (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 

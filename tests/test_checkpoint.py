@@ -10,7 +10,7 @@ from lidarup_jax import checkpoint, training
 from lidarup_jax.checkpoint import CheckpointError, TrainCheckpointer, restore_params, save_checkpoint
 from lidarup_jax.model import denoise
 
-from conftest import micro_config
+from helpers import micro_config
 
 
 def _leaves(tree):

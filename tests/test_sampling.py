@@ -9,7 +9,7 @@ import pytest
 from lidarup_jax import sampling
 from lidarup_jax.model import init_params
 
-from conftest import micro_config
+from helpers import micro_config
 
 
 def _sparse(batch, rows=4, width=64, seed=0):

@@ -10,7 +10,7 @@ import pytest
 from lidarup_jax import training
 from lidarup_jax.config import TrainConfig
 
-from conftest import micro_config
+from helpers import micro_config
 
 
 def _images(batch, seed=0, height=16, width=64):
