@@ -210,7 +210,7 @@ def run(args) -> dict:
     try:
         with open(log_path, "a") as log_file, tqdm(
             total=tc.total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True, file=sys.stdout,
-            disable=not main_process,
+            disable=not main_process, mininterval=1.0 if sys.stdout.isatty() else 15.0,
         ) as bar:
             step = start_step
             while step < tc.total_steps:
