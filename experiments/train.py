@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train a conditional diffusion model for LiDAR range-image upsampling.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--config", default="tiny", help=f"configuration name: {', '.join(CONFIG_NAMES)}")
+    p.add_argument("--config", default="tiny", help=f"configuration name ({', '.join(CONFIG_NAMES)}) or a .json config file")
     p.add_argument(
         "--dataset",
         default=None,
@@ -149,7 +149,7 @@ def run(args) -> dict:
     from tqdm import tqdm
 
     from lidarup_jax import parallel
-    from lidarup_jax.checkpoint import TrainCheckpointer
+    from lidarup_jax.checkpoint import CheckpointError, TrainCheckpointer
     from lidarup_jax.config import load_config
     from lidarup_jax.data.pipeline import make_train_iterator
     from lidarup_jax.training import init_train_state, train_step
@@ -189,7 +189,10 @@ def run(args) -> dict:
         shard_count=jax.process_count(),
     )
     ckpt = TrainCheckpointer(workdir / "checkpoints", keep=tc.keep_checkpoints)
-    restored = ckpt.restore_latest(state, log=log)
+    try:
+        restored = ckpt.restore_latest(state, log=log)
+    except CheckpointError as exc:
+        raise SystemExit(f"error: {exc}")
     if restored is not None:
         state, data_state, step = restored
         if data_state is not None:

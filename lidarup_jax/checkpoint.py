@@ -246,11 +246,14 @@ class TrainCheckpointer:
     def _restore(self, template_state, step: int):
         meta = self._mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         saved = config_from_dict(meta["config"])
-        if saved != template_state.config:
-            raise CheckpointError(
-                f"{self.directory}: step {step} was written by config {saved.name!r} with different settings; "
-                "use another --workdir or the same config"
-            )
+        current = template_state.config
+        for part in ("image", "model", "diffusion", "masks"):
+            if getattr(saved, part) != getattr(current, part):
+                raise CheckpointError(
+                    f"{self.directory}: step {step} was written by config {saved.name!r} with different {part} settings; "
+                    "use another --workdir or the same config"
+                )
+        # Training-loop settings (length, batch, learning rate, ...) may change between runs.
         template = {
             "step": np.asarray(0, np.int64),
             "weights": template_state.weights,

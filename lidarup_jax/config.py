@@ -319,20 +319,40 @@ CONFIG_NAMES = tuple(_FACTORIES)
 
 
 def load_config(name: str, **overrides) -> Config:
-    """Return the named configuration.
+    """Return the named configuration, or one stored as JSON.
 
     Args:
-      name: one of ``CONFIG_NAMES`` (case-insensitive).
+      name: one of ``CONFIG_NAMES`` (case-insensitive), or the path of a ``.json`` file
+        holding ``config_to_dict(cfg)`` (e.g. a custom geometry or network size).
       **overrides: top-level fields to replace (e.g. ``train=TrainConfig(...)``).
 
     Raises:
-      ValueError: for an unknown name, listing the known ones.
+      ValueError: for an unknown name (listing the known ones) or an unreadable/invalid file.
     """
     key = str(name).strip().lower()
-    if key not in _FACTORIES:
-        raise ValueError(f"unknown config {name!r}; known configs: {', '.join(CONFIG_NAMES)}")
-    cfg = _FACTORIES[key]()
+    if key.endswith(".json"):
+        cfg = _load_json_config(str(name))
+    elif key not in _FACTORIES:
+        raise ValueError(f"unknown config {name!r}; known configs: {', '.join(CONFIG_NAMES)} (or a path to a .json config)")
+    else:
+        cfg = _FACTORIES[key]()
     return replace(cfg, **overrides) if overrides else cfg
+
+
+def _load_json_config(path: str) -> Config:
+    import json
+
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"config file {path}: cannot be read as JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path}: expected a JSON object")
+    try:
+        return config_from_dict(data)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"config file {path}: {exc}") from exc
 
 
 def config_to_dict(cfg: Config) -> dict:

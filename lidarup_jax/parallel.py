@@ -127,9 +127,20 @@ def global_batch_from_local(local_batch, mesh: Mesh):
     return jax.make_array_from_process_local_data(batch_sharding(mesh), np.asarray(local_batch))
 
 
+def _place_leaf(x, sharding):
+    if jax.process_count() == 1:
+        return jax.device_put(x, sharding)
+    if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+        data = jax.make_array_from_process_local_data(sharding, np.asarray(jax.random.key_data(x)))
+        return jax.jit(jax.random.wrap_key_data, out_shardings=sharding)(data)
+    # Every process holds the same full value; assemble the global (replicated) array from it.
+    return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+
+
 def place_state(state, mesh: Mesh):
-    """Put the train state on the mesh with `state_sharding` (replicated)."""
-    return jax.device_put(state, state_sharding(state, mesh))
+    """Put the train state on the mesh with `state_sharding` (replicated). In a multi-process
+    run every process must pass the same values (same seed or the same restored checkpoint)."""
+    return jax.tree_util.tree_map(_place_leaf, state, state_sharding(state, mesh))
 
 
 def jit_sharded_train_step(step_fn, state, mesh: Mesh):

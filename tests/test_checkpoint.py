@@ -86,5 +86,5 @@ def test_resume_rejects_other_config(tmp_path):
     with TrainCheckpointer(tmp_path / "ckpt") as ck:
         ck.save(state)
     other = training.init_train_state(micro_config("d"), jax.random.key(0))
-    with TrainCheckpointer(tmp_path / "ckpt") as ck, pytest.raises(CheckpointError, match="different settings"):
+    with TrainCheckpointer(tmp_path / "ckpt") as ck, pytest.raises(CheckpointError, match="different masks settings"):
         ck.restore_latest(other)

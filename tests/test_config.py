@@ -56,3 +56,17 @@ def test_bad_fields_are_rejected():
         Config(train=TrainConfig(crop_width=100))
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(batch_size=0)
+
+
+def test_json_config_files(tmp_path):
+    import json
+
+    cfg = load_config("tiny")
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(config_to_dict(cfg)))
+    assert load_config(str(path)) == cfg
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json"):
+        load_config(str(tmp_path / "bad.json"))
+    with pytest.raises(ValueError, match="missing.json"):
+        load_config(str(tmp_path / "missing.json"))

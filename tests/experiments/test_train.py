@@ -1,0 +1,191 @@
+"""`python -m experiments.train` end to end: resume, multi-device, multi-process, kill-and-resume.
+
+Every run is a real subprocess of the command users type. Runs share a persistent compilation
+cache so that each child compiles the (micro) train step once.
+"""
+
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from helpers import FIXTURES, micro_config
+from lidarup_jax.checkpoint import TrainCheckpointer
+from lidarup_jax.config import config_to_dict
+from lidarup_jax.training import init_train_state
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    data = root / "scans"
+    data.mkdir()
+    for f in sorted((FIXTURES / "lidar" / "kitti_hdl64e").glob("*.bin")):
+        shutil.copy(f, data / f.name)
+    cfg = micro_config("c", batch_size=4, total_steps=12, checkpoint_every=2, log_every=1, keep_checkpoints=20)
+    cfg_path = root / "micro.json"
+    cfg_path.write_text(json.dumps(config_to_dict(cfg)))
+    return {"root": root, "data": data, "config": cfg, "config_path": cfg_path, "cache": root / "jax-cache"}
+
+
+def _env(setup, devices=1):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["JAX_COMPILATION_CACHE_DIR"] = str(setup["cache"])
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _cmd(setup, workdir, *extra):
+    return [sys.executable, "-m", "experiments.train", "--config", str(setup["config_path"]), "--data-dir", str(setup["data"]),
+            "--workdir", str(workdir), "--num-threads", "1", *extra]
+
+
+def _run(setup, workdir, *extra, devices=1, check=True):
+    res = subprocess.run(_cmd(setup, workdir, *extra), cwd=REPO, env=_env(setup, devices), capture_output=True, text=True, timeout=600)
+    if check and res.returncode != 0:
+        raise AssertionError(f"train failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
+    return res
+
+
+def _final_state(setup, workdir):
+    template = init_train_state(setup["config"], jax.random.key(0))
+    with TrainCheckpointer(Path(workdir) / "checkpoints") as ck:
+        state, data_state, step = ck.restore_latest(template)
+    return state, step
+
+
+def _weights(state):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves((state.weights, state.ema_weights))]
+
+
+@pytest.fixture(scope="module")
+def reference(setup):
+    workdir = setup["root"] / "reference"
+    res = _run(setup, workdir)
+    state, step = _final_state(setup, workdir)
+    assert step == 12
+    return {"state": state, "stdout": res.stdout, "workdir": workdir}
+
+
+def test_help_lists_options():
+    res = subprocess.run([sys.executable, "-m", "experiments.train", "--config", "c", "--help"], cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 0
+    for flag in ("--config", "--data-dir", "--workdir", "--steps", "--batch-size", "--seed", "--dataset", "--coordinator-address"):
+        assert flag in res.stdout
+
+
+def test_training_reports_and_resumes(setup, reference):
+    out = reference["stdout"]
+    assert "done: 12 steps" in out and "loss fell from" in out and "checkpoint (EMA weights) in" in out
+    assert (reference["workdir"] / "summary.json").exists()
+    log = [json.loads(l) for l in (reference["workdir"] / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == list(range(1, 13))
+    # continuing the finished run to 14 steps resumes from step 12
+    workdir = setup["root"] / "continued"
+    shutil.copytree(reference["workdir"], workdir)
+    res = _run(setup, workdir, "--steps", "14")
+    assert "resumed from step 12" in res.stdout
+    assert _final_state(setup, workdir)[1] == 14
+
+
+def test_four_devices_match_one(setup, reference):
+    workdir = setup["root"] / "four"
+    res = _run(setup, workdir, devices=4)
+    assert "4 device(s)" in res.stdout
+    state, step = _final_state(setup, workdir)
+    assert step == 12
+    for a, b in zip(_weights(reference["state"]), _weights(state)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_batch_must_divide_devices(setup):
+    res = _run(setup, setup["root"] / "three", "--batch-size", "6", devices=4, check=False)
+    assert res.returncode != 0 and "does not divide over 4 devices" in (res.stderr + res.stdout)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_match_one(setup, reference):
+    workdir = setup["root"] / "two-proc"
+    addr = f"127.0.0.1:{_free_port()}"
+    procs = [
+        subprocess.Popen(
+            _cmd(setup, workdir, "--coordinator-address", addr, "--num-processes", "2", "--process-id", str(i)),
+            cwd=REPO, env=_env(setup, 1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (so, se) in zip(procs, outs):
+        assert p.returncode == 0, f"process failed:\n{so[-2000:]}\n{se[-3000:]}"
+    assert "2 device(s) in 2 process(es)" in outs[0][0]
+    assert "done:" not in outs[1][0], "only process 0 logs"
+    state, step = _final_state(setup, workdir)
+    assert step == 12
+    for a, b in zip(_weights(reference["state"]), _weights(state)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def _steps_on_disk(workdir):
+    d = Path(workdir) / "checkpoints"
+    return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.exists() else []
+
+
+def test_sigkill_at_random_points_then_resume_is_bit_identical(setup, reference):
+    workdir = setup["root"] / "killed"
+    rng = random.Random(1234)
+    kills = 0
+    for target in (2, 6, 8):  # kill after these checkpoints exist, plus a random delay
+        proc = subprocess.Popen(_cmd(setup, workdir), cwd=REPO, env=_env(setup), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            if _steps_on_disk(workdir) and max(_steps_on_disk(workdir)) >= target:
+                break
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.3))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait()
+    assert kills >= 2, "the runs finished before they could be killed"
+    res = _run(setup, workdir)
+    assert "resumed from step" in res.stdout
+    state, step = _final_state(setup, workdir)
+    assert step == 12
+    for a, b in zip(_weights(reference["state"]), _weights(state)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_sigterm_saves_a_checkpoint_before_exit(setup):
+    workdir = setup["root"] / "term"
+    proc = subprocess.Popen(_cmd(setup, workdir, "--checkpoint-every", "1000", "--steps", "2000"), cwd=REPO, env=_env(setup),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = workdir / "train_log.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (log.exists() and len(log.read_text().splitlines()) >= 3):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    assert "checkpoint saved at step" in out
+    steps = _steps_on_disk(workdir)
+    assert steps and steps[-1] >= 3
