@@ -143,6 +143,24 @@ def _final_score(params, held_out, args, log):
     return {"ours": m_ours, "bilinear": m_bil, "scans": n, "steps": args.eval_steps}
 
 
+def _sample_panel(params, image, args):
+    """Figure: sparse input, bilinear, ours (8 steps) and ground truth for one scan."""
+    import jax
+    import numpy as np
+
+    from lidarup_jax import baselines, viz
+    from lidarup_jax.sampling import upsample
+
+    ratio = params.config.eval_ratio
+    sparse = image[None, ::ratio]
+    ours = np.asarray(upsample(params, sparse, steps=args.eval_steps, key=jax.random.key(args.seed)))[0]
+    bil = np.asarray(baselines.interpolate_rows(sparse, ratio, "bilinear"))[0]
+    shown_input = np.full_like(image, -1.0)
+    shown_input[::ratio] = image[::ratio]
+    panels = {f"input (every {ratio}th row)": shown_input, "bilinear": bil, f"ours ({args.eval_steps} steps)": ours, "ground truth": image}
+    return viz.range_image_panel(panels, params.config.image)
+
+
 def run(args) -> dict:
     import jax
     import numpy as np
@@ -167,13 +185,16 @@ def run(args) -> dict:
         raise SystemExit(str(exc))
     workdir = Path(args.workdir or f"runs/{config.name}")
     workdir.mkdir(parents=True, exist_ok=True)
-    log_path = workdir / "train_log.jsonl"
 
     def log(msg):
         if main_process:
             tqdm.write(msg)
 
+    from lidarup_jax.metrics_log import MetricsWriter
+
     source, description, held_out = build_source(args, config)
+    writer = MetricsWriter(workdir / "logs", enabled=main_process)
+    panel_scan = (held_out if held_out is not None else source)[0]["image"] if jax.process_count() == 1 else None
     tc = config.train
     log(f"config {config.name!r}: {config.image.height}x{config.image.width}, base {config.model.base_channels}, "
         f"batch {tc.batch_size}, {tc.total_steps} steps; data: {description}; workdir {workdir}; "
@@ -211,7 +232,7 @@ def run(args) -> dict:
     losses, step_times = [], []
     t_start = time.perf_counter()
     try:
-        with open(log_path, "a") as log_file, tqdm(
+        with tqdm(
             total=tc.total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True, file=sys.stdout,
             disable=not main_process, mininterval=1.0 if sys.stdout.isatty() else 15.0,
         ) as bar:
@@ -230,18 +251,21 @@ def run(args) -> dict:
                 bar.set_postfix(loss=f"{loss:.4f}")
                 if main_process and (step % tc.log_every == 0 or step == tc.total_steps):
                     rec = {k: float(v) for k, v in metrics.items()}
-                    rec.update(step=step, step_time=float(np.median(step_times[-tc.log_every:])))
-                    log_file.write(json.dumps(rec) + "\n")
-                    log_file.flush()
+                    rec["step_time_s"] = float(np.median(step_times[-tc.log_every:]))
+                    writer.scalars(step, rec)
                 if step % tc.checkpoint_every == 0 or step == tc.total_steps or stop["signal"] is not None:
                     ckpt.save(state, data_state=iterator.get_state(), metrics={"loss": loss})
+                    if panel_scan is not None and main_process and stop["signal"] is None:
+                        writer.figure(step, "samples", _sample_panel(state.model_params(ema=True), panel_scan, args))
                 if stop["signal"] is not None:
                     log(f"received signal {stop['signal']}: checkpoint saved at step {step}; exiting")
                     ckpt.close()
+                    writer.close()
                     raise SystemExit(0)
     finally:
         signal.signal(signal.SIGTERM, previous)
     ckpt.close()
+    writer.close()
     wall = time.perf_counter() - t_start
     summary = {"config": config.name, "workdir": str(workdir), "checkpoint": str(ckpt.directory), "final_step": int(state.step)}
     log("")
@@ -255,6 +279,7 @@ def run(args) -> dict:
             f"median step time {np.median(steady):.3f} s at batch {tc.batch_size}")
     if held_out is not None and args.eval_scans > 0 and main_process:
         summary["score"] = _final_score(state.model_params(ema=True), held_out, args, log)
+    log(f"TensorBoard logs and sample panels: {workdir / 'logs'} (tensorboard --logdir {workdir / 'logs'})")
     log(f"use it: lidarup upsample SCAN.bin -o out/ --checkpoint {ckpt.directory}")
     if main_process:
         (workdir / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -93,8 +93,10 @@ def test_training_reports_and_resumes(setup, reference):
     out = reference["stdout"]
     assert "done: 12 steps" in out and "loss fell from" in out and "checkpoint (EMA weights) in" in out
     assert (reference["workdir"] / "summary.json").exists()
-    log = [json.loads(l) for l in (reference["workdir"] / "train_log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in log] == list(range(1, 13))
+    log = [json.loads(l) for l in (reference["workdir"] / "logs" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "loss" in r] == list(range(1, 13))
+    assert any(r.get("image") == "samples" for r in log), "sample panels are logged at checkpoints"
+    assert list((reference["workdir"] / "logs").glob("events.out.tfevents.*")), "TensorBoard event file"
     # continuing the finished run to 14 steps resumes from step 12
     workdir = setup["root"] / "continued"
     shutil.copytree(reference["workdir"], workdir)
@@ -179,7 +181,7 @@ def test_sigterm_saves_a_checkpoint_before_exit(setup):
     workdir = setup["root"] / "term"
     proc = subprocess.Popen(_cmd(setup, workdir, "--checkpoint-every", "1000", "--steps", "2000"), cwd=REPO, env=_env(setup),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = workdir / "train_log.jsonl"
+    log = workdir / "logs" / "metrics.jsonl"
     deadline = time.time() + 300
     while time.time() < deadline and not (log.exists() and len(log.read_text().splitlines()) >= 3):
         time.sleep(0.05)
