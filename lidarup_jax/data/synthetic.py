@@ -2,35 +2,39 @@
 
 ``synthetic_scan(seed, sensor="hdl64e")`` returns one KITTI-format scan, an ``(N, 4)`` float32
 array of ``x, y, z`` [m, sensor frame: x forward, y left, z up] and reflectance in ``[0, 1]``
-(quantised to 0.01 like KITTI's). Every seed gives a different scene; the same seed always gives
-the same array (numpy only, no global random state). Points are ordered beam by beam (top beam
-first), each beam in azimuth order, as KITTI's ``.bin`` files are.
+(0.01 steps, like KITTI's). Every integer seed gives a different scene and the same seed always
+the same array (numpy only, no global random state), so the supply of scans is unlimited.
+Points come beam by beam (top beam first), each beam one turn in azimuth, as in KITTI's ``.bin``.
 
-Scene (street frame: u along the street, w across, the vehicle near u = 0 in the right lane):
-a road plane with small grade and camber, lane markings and dark asphalt patches, curbs and
-sidewalks, building façades with windows (glass drops or shows the interior), gaps, alleys, side
-streets and a street end; parked and moving cars (body, cabin with glass, wheels, number plates),
-vans, poles with signs, street and yard trees (trunk plus volumetric crowns that return ragged,
-partly see-through points), hedges, bushes, fences, walls, pedestrians and cyclists; some scenes
-are residential, some open fields or country roads.
+Scene (street frame: u along the street, w across; the vehicle in a right-hand lane at u = 0):
+one of urban / residential / suburban / rural layouts: a road plane with grade, camber and
+vehicle roll / pitch, lanes with markings, dark asphalt patches, curbs, sidewalks and grass
+verges; façades with windows (glass drops or shows the room behind) and gaps, alleys, side
+streets / intersections with zebra crossings, a street end; parked and moving cars and vans
+(body, glass cabin, wheels, number plates), a cyclist, pedestrians, lamp posts with signs,
+bollards; street, yard and field trees (trunk + 1-3 volumetric crowns returning ragged, partly
+see-through points), hedges, bushes, fences, walls, guard rails.
 
-Sensor (``hdl64e``): KITTI's Velodyne HDL-64E. The 64 intrinsic beam elevations and the lasers'
-vertical offsets (0.205 m for the upper block, 0.13 m for the lower) were fitted to the real
-KITTI scans in ``tests/fixtures/lidar`` (per ring, ``z = d_xy tan(e) + offset``), which reproduces
-KITTI's elevations from the sensor origin (about +3° down to -24.5°, range dependent) and the
-row-aliasing pattern of the 64x1024 projection. 2160 firings per turn (0.167°), mounted 1.73 m
-above the road, 2 cm range noise, 3 mrad beam divergence (mixed points at depth edges), returns
-up to 120 m with a detection threshold on reflectance / range², random drops, dark / specular
-(glass) / grazing-angle drops, KITTI's recording car occluding parts of the lowest beams, and
-KITTI-like reflectance: material albedo x incidence x range fall-off (dark beyond ~30 m, zeros
-beyond ~60 m), quantised to 0.01.
+Sensor ``hdl64e`` = KITTI's Velodyne HDL-64E, measured on the real scans in tests/fixtures/lidar:
+the 64 intrinsic beam elevations (`HDL64E_KITTI_ELEVATIONS_DEG`) and laser heights (0.205 m
+upper block, 0.13 m lower block) reproduce KITTI's elevations seen from the origin (+3° .. -24.5°,
+range dependent) and the row-aliasing pattern of the 64x1024 projection; the lower block's
+elevation wanders with azimuth as in KITTI; per-laser reflectance gains (`HDL64E_KITTI_GAINS`)
+and range biases (`HDL64E_KITTI_RANGE_BIAS_M`, the ring-to-ring steps on KITTI's walls); the
+recording car hiding parts of the lowest beams (`_KITTI_EGO_MASK`). 2160 firings per turn
+(0.167°), road ~1.78 m below the origin, 1.5 cm range noise, mixed / lost points at depth edges
+(beam footprint straddling two surfaces), returns up to 120 m with a detection threshold on
+albedo x cos(incidence) / range², random and dark / specular (glass) / grazing drops, no return
+from the sky. Reflectance = per-laser gain x material albedo (with texture) x incidence term x
+range fall-off, zero for weak returns and, patchily, for most returns beyond ~45 m.
 
-Other sensors (``hdl32e``, ``vlp16``, ``os1-64``, ``os1-128``, i.e. the names of
-`lidarup_jax.sensors`) use that preset's beam table and horizontal resolution, no laser offsets
-and no ego-vehicle occlusion.
+Other names of `lidarup_jax.sensors` (``hdl32e``, ``vlp16``, ``os1-64``, ``os1-128``, or a
+`Sensor`) use that preset's beam table, horizontal resolution, mounting height and optical centre,
+a generic car body (roof, bonnet / boot) under the sensor instead of KITTI's ego mask, and none of
+KITTI's laser offsets, gains, biases or wander.
 
-Speed: about 0.1 s per HDL-64E scan on one CPU core (rays are grouped per primitive inside each
-primitive's angular window and intersected analytically with numpy).
+Speed: ~0.09-0.15 s of one CPU core per HDL-64E scan (~138k rays against ~250-800 primitives:
+each primitive is intersected analytically with the rays inside its angular window, in numpy).
 """
 
 from __future__ import annotations
@@ -38,11 +42,10 @@ from __future__ import annotations
 import math
 import operator
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
-__all__ = ["synthetic_scan", "SYNTHETIC_SENSORS", "HDL64E_KITTI_ELEVATIONS_DEG"]
+__all__ = ["synthetic_scan", "HDL64E_KITTI_ELEVATIONS_DEG", "HDL64E_KITTI_GAINS", "HDL64E_KITTI_RANGE_BIAS_M"]
 
 # --------------------------------------------------------------------------------------------
 # Sensor models
@@ -72,28 +75,32 @@ HDL64E_KITTI_GAINS = (
     0.87, 1.09, 1.23, 0.63, 1.01, 0.87, 0.85, 1.0, 1.23, 1.38, 0.8, 0.8, 0.74, 1.0, 1.04, 1.0,
 )
 
-# KITTI's recording car and roof rack hide parts of the lowest beams (measured on the real scans):
-# (azimuth from, azimuth to [deg, atan2(y, x)], beams at or below this elevation [deg], P(blocked)).
-_KITTI_EGO_SECTORS = (
-    (160.0, 200.0, -19.2, 1.0),     # rear of the car (wraps through 180°)
-    (-160.0, -150.0, -13.8, 0.6),   # rear-right post
-    (-160.0, -150.0, -21.9, 1.0),
-    (160.0, 170.0, -13.8, 0.5),     # rear-left post
-    (150.0, 160.0, -13.8, 0.3),
-    (150.0, 160.0, -21.0, 0.5),
-    (-150.0, -100.0, -13.8, 0.2),
-    (-130.0, -120.0, -20.6, 0.75),
-    (-70.0, -60.0, -16.4, 1.0),     # right-side mount
-    (-80.0, -70.0, -18.0, 0.55),
-    (-60.0, -50.0, -18.0, 0.5),
-    (-10.0, 10.0, -21.7, 1.0),      # front of the roof
-    (-20.0, -10.0, -22.2, 0.6),
-    (10.0, 20.0, -22.2, 0.7),
-    (-40.0, -20.0, -23.2, 0.5),
-    (20.0, 40.0, -23.7, 0.5),
-    (130.0, 140.0, -20.9, 0.65),
-    (120.0, 130.0, -22.0, 0.25),
-    (140.0, 150.0, -23.2, 0.5),
+# Per-laser range bias [m] of KITTI's upper block (beams 0-31): KITTI's walls show the same
+# signed range step between neighbouring rings in every recording (median over wall pixels 4-30 m;
+# the steps agree between recordings to ~1 cm), integrated to zero mean; sigma 3.5 cm. The
+# lower block sees mostly ground, where the step is geometry, so it gets no bias.
+HDL64E_KITTI_RANGE_BIAS_M = (
+    0.029, -0.013, 0.018, -0.041, 0.015, -0.108, 0.047, -0.03, -0.036, -0.015, 0.047, -0.003,
+    0.032, -0.003, -0.022, -0.034, 0.046, -0.005, 0.077, -0.002, 0.019, -0.032, -0.002, -0.014,
+    0.035, -0.014, 0.018, -0.035, 0.045, -0.01, -0.002, -0.008,
+) + (0.0,) * 32
+
+# Where KITTI's recording car (roof edge, bonnet, sensor mounts) hides the lowest beams, read off
+# the real scans' return map (5 scans, 2° azimuth bins): (azimuth from, azimuth to [deg,
+# atan2(y, x), may run past 180], first beam, last beam), beams counted from the top (0..63).
+_KITTI_EGO_MASK = (
+    (-164.0, -152.0, 42, 51),   # rear-right mount
+    (156.0, 166.0, 42, 52),     # rear-left mount
+    (166.0, 194.0, 52, 63),     # rear of the car, widening downwards
+    (158.0, 202.0, 53, 63),
+    (154.0, 210.0, 58, 63),
+    (-128.0, -120.0, 55, 63),
+    (-76.0, -58.0, 47, 59),     # right-side mount
+    (-12.0, 10.0, 57, 57),      # front of the roof / bonnet
+    (-14.0, 18.0, 58, 63),
+    (-36.0, -26.0, 60, 63),
+    (26.0, 38.0, 61, 63),
+    (132.0, 146.0, 55, 63),
 )
 
 
@@ -105,16 +112,16 @@ class _Lidar:
     elevations_deg: tuple[float, ...]   # (B,) intrinsic elevation, strictly decreasing
     offsets_m: tuple[float, ...]        # (B,) height of each laser above the sensor origin
     azimuth_steps: int                  # firings per turn
-    mount_height_m: float = 1.76  # KITTI quotes 1.73 m; its scans put the nearby road ~1.77 m down
-    range_noise_m: float = 0.02
+    mount_height_m: float = 1.78  # KITTI quotes 1.73 m; its scans put the nearby road ~1.78 m down
+    range_noise_m: float = 0.015
     max_range_m: float = 120.0
     min_range_m: float = 0.9
-    divergence_rad: float = 0.003
     # Amplitude scale of each beam's elevation wander along the turn (deg).
     wobble_deg: tuple[float, ...] = ()
-    # Per-beam reflectance gain (empty: 1 for all).
+    # Per-beam reflectance gain (empty: 1 for all) and range bias [m] (empty: 0).
     gains: tuple[float, ...] = ()
-    ego_sectors: tuple[tuple[float, float, float, float], ...] = ()
+    range_bias_m: tuple[float, ...] = ()
+    ego_mask: tuple[tuple[float, float, int, int], ...] = ()
 
 
 _HDL64E = _Lidar(
@@ -122,56 +129,51 @@ _HDL64E = _Lidar(
     elevations_deg=HDL64E_KITTI_ELEVATIONS_DEG,
     offsets_m=(0.205,) * 32 + (0.13,) * 32,
     azimuth_steps=2160,
-    ego_sectors=_KITTI_EGO_SECTORS,
+    ego_mask=_KITTI_EGO_MASK,
     # KITTI's upper block holds its elevation along the turn (p5-p95 spread 0.16°); the lower
     # block's points wander by 0.7-1.5° (p5-p95) with azimuth, differently per recording.
     wobble_deg=(0.03,) * 32 + (0.6,) * 32,
     gains=HDL64E_KITTI_GAINS,
+    range_bias_m=HDL64E_KITTI_RANGE_BIAS_M,
 )
 
-# Mounting heights for the other presets (typical vehicle roof mounts).
-_MOUNT_HEIGHT_M = {"hdl32e": 1.84, "vlp16": 1.75, "os1-64": 1.75, "os1-128": 1.75}
-# Native firings per turn when the preset's image width is only a projection choice.
-_NATIVE_STEPS = {"hdl32e": 1084, "vlp16": 1800, "os1-64": 1024, "os1-128": 1024}
+def _sensor_model(sensor) -> _Lidar:
+    """The ray model for a sensor name (or a `lidarup_jax.sensors.Sensor`)."""
+    from lidarup_jax import sensors as sensors_mod
 
-SYNTHETIC_SENSORS = ("hdl64e", "hdl32e", "vlp16", "os1-64", "os1-128")
-
-
-def _sensor_model(sensor: str) -> _Lidar:
-    if not isinstance(sensor, str):
-        raise ValueError(f"synthetic_scan: sensor must be a name string, got {type(sensor).__name__}")
-    key = sensor.strip().lower()
-    if key == "hdl64e":
-        return _HDL64E
-    try:
-        from lidarup_jax import sensors as sensors_mod  # the presets; optional at import time
-    except ImportError:  # pragma: no cover - only while sensors.py does not exist
-        sensors_mod = None
-    known = tuple(getattr(sensors_mod, "SENSOR_NAMES", SYNTHETIC_SENSORS)) if sensors_mod else ("hdl64e",)
-    if sensors_mod is None or key not in {k.lower() for k in known}:
+    if isinstance(sensor, str):
+        key = sensor.strip().lower()
+        if key in ("hdl64e", "hdl-64e"):
+            return _HDL64E
+        try:
+            preset = sensors_mod.get_sensor(key)
+        except ValueError:
+            raise ValueError(
+                f"synthetic_scan: unknown sensor {sensor!r}; known sensors: {', '.join(sensors_mod.SENSOR_NAMES)}"
+            ) from None
+    elif isinstance(sensor, sensors_mod.Sensor):
+        if sensor == sensors_mod.get_sensor("hdl64e"):
+            return _HDL64E
+        preset = sensor
+    else:
         raise ValueError(
-            f"synthetic_scan: unknown sensor {sensor!r}; known sensors: {', '.join(known)}"
-            + ("" if sensors_mod else " (lidarup_jax.sensors is not available, only 'hdl64e' works)")
+            f"synthetic_scan: sensor must be a name ({', '.join(sensors_mod.SENSOR_NAMES)}) or a Sensor, "
+            f"got {type(sensor).__name__}"
         )
-    try:
-        preset = sensors_mod.get_sensor(key)
-    except ValueError as err:
-        raise ValueError(f"synthetic_scan: unknown sensor {sensor!r}: {err}") from None
     spec = preset.image_spec
     if spec.beam_elevations_deg is not None:
         elev = np.asarray(spec.beam_elevations_deg, dtype=np.float64)
-    else:  # linear table: beams at the row centres
+    else:  # linear table: one beam at each row centre
         i = np.arange(spec.height, dtype=np.float64) + 0.5
         elev = spec.elevation_top_deg - spec.fov_deg * i / spec.height
-    elev = np.sort(elev)[::-1]
-    steps = int(_NATIVE_STEPS.get(key, spec.width))
     return _Lidar(
-        name=key,
+        name=preset.name,
         elevations_deg=tuple(float(e) for e in elev),
-        offsets_m=(0.0,) * elev.size,
-        azimuth_steps=max(steps, spec.width),
-        mount_height_m=float(getattr(preset, "mount_height_m", _MOUNT_HEIGHT_M.get(key, 1.75))),
-        max_range_m=float(getattr(preset, "max_range_m", 120.0)),
+        # Rays start at the sensor's optical centre (e.g. 36 mm above an Ouster's origin).
+        offsets_m=(float(preset.origin_m[2]),) * elev.size,
+        azimuth_steps=max(int(round(360.0 / preset.horizontal_resolution_deg)), 16),
+        mount_height_m=float(preset.mount_height_m),
+        max_range_m=max(float(spec.max_depth), 100.0),
     )
 
 
@@ -180,21 +182,21 @@ def _sensor_model(sensor: str) -> _Lidar:
 # --------------------------------------------------------------------------------------------
 
 ROAD, MARKING, SIDEWALK, TERRAIN, BUILDING, GLASS, CAR, CAR_GLASS, PLATE, TYRE = range(10)
-FOLIAGE, TRUNK, POLE, SIGN, PERSON, FENCE, WALL, METAL, INTERIOR = range(10, 19)
-_N_MAT = 19
+FOLIAGE, TRUNK, POLE, SIGN, PERSON, FENCE, WALL, METAL, INTERIOR, EGO = range(10, 20)
+_N_MAT = 20
 
 # Per material: per-ray albedo noise (relative), weight of the incidence term, extra drop prob.
 _TEXTURE = np.zeros(_N_MAT)
 _INCIDENCE = np.full(_N_MAT, 0.35)
 _DROP = np.zeros(_N_MAT)
 for _m, _tex, _inc, _drop in (
-    (ROAD, 0.14, 0.05, 0.0), (MARKING, 0.08, 0.05, 0.0), (SIDEWALK, 0.14, 0.05, 0.0),
-    (TERRAIN, 0.16, 0.05, 0.0), (BUILDING, 0.14, 0.2, 0.0), (GLASS, 0.5, 0.2, 0.55),
+    (ROAD, 0.09, 0.05, 0.0), (MARKING, 0.08, 0.05, 0.0), (SIDEWALK, 0.12, 0.05, 0.0),
+    (TERRAIN, 0.12, 0.05, 0.0), (BUILDING, 0.14, 0.2, 0.0), (GLASS, 0.5, 0.2, 0.55),
     (CAR, 0.2, 0.5, 0.03), (CAR_GLASS, 0.5, 0.4, 0.55), (PLATE, 0.06, 0.0, 0.0),
     (TYRE, 0.4, 0.3, 0.2), (FOLIAGE, 0.25, 0.1, 0.0), (TRUNK, 0.15, 0.2, 0.0),
     (POLE, 0.3, 0.3, 0.05), (SIGN, 0.06, 0.0, 0.0), (PERSON, 0.25, 0.2, 0.0),
     (FENCE, 0.25, 0.2, 0.0), (WALL, 0.14, 0.2, 0.0), (METAL, 0.3, 0.4, 0.05),
-    (INTERIOR, 0.4, 0.2, 0.2),
+    (INTERIOR, 0.4, 0.2, 0.2), (EGO, 0.0, 0.0, 1.0),  # the recording car itself: never reported
 ):
     _TEXTURE[_m], _INCIDENCE[_m], _DROP[_m] = _tex, _inc, _drop
 
@@ -212,17 +214,22 @@ def _hash_noise(ix, iy, salt):
 
 
 def _value_noise(x, y, scale, salt):
-    """Smooth value noise in [0, 1) over the plane, feature size `scale` metres."""
-    gx, gy = x / scale, y / scale
-    ix, iy = np.floor(gx), np.floor(gy)
-    fx, fy = gx - ix, gy - iy
-    fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
-    ix, iy = ix.astype(np.int64), iy.astype(np.int64)
-    a = _hash_noise(ix, iy, salt)
-    b = _hash_noise(ix + 1, iy, salt)
-    c = _hash_noise(ix, iy + 1, salt)
-    d = _hash_noise(ix + 1, iy + 1, salt)
-    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+    """Smooth value noise in [0, 1) over the plane, feature size `scale` metres (vectorised)."""
+    gx, gy = np.asarray(x, np.float64) / scale, np.asarray(y, np.float64) / scale
+    if gx.size == 0:
+        return np.zeros(gx.shape)
+    fx, fy = np.floor(gx), np.floor(gy)
+    ix0, iy0 = int(fx.min()), int(fy.min())
+    # Hash the lattice once over the queried area, then interpolate from the table.
+    lx = np.arange(ix0, int(fx.max()) + 2)
+    ly = np.arange(iy0, int(fy.max()) + 2)
+    table = _hash_noise(lx[None, :], ly[:, None], salt)
+    ix, iy = (fx - ix0).astype(np.intp), (fy - iy0).astype(np.intp)
+    ux, uy = gx - fx, gy - fy
+    ux, uy = ux * ux * (3 - 2 * ux), uy * uy * (3 - 2 * uy)
+    a, b = table[iy, ix], table[iy, ix + 1]
+    c, d = table[iy + 1, ix], table[iy + 1, ix + 1]
+    return (a * (1 - ux) + b * ux) * (1 - uy) + (c * (1 - ux) + d * ux) * uy
 
 
 # --------------------------------------------------------------------------------------------
@@ -241,7 +248,6 @@ class _Scene:
     """Primitive lists in the world frame (origin at the sensor, ground near z = -height)."""
 
     def __init__(self, rng: np.random.Generator, height: float):
-        self.rng = rng
         self.height = height
         # Ground plane z = -height + gx x + gy y (grade and camber relative to the vehicle).
         self.gx = float(rng.normal(0.0, 0.012))
@@ -249,9 +255,17 @@ class _Scene:
         self.boxes: list[list[float]] = []
         self.cyls: list[list[float]] = []
         self.ells: list[list[float]] = []
-        # Street frame: axis yaw and the vehicle's lateral position w_v.
+        # Street frame: axis yaw and the vehicle's lateral position w_v; the layout below is
+        # filled in by _build_scene and read when shading ground hits.
         self.yaw = 0.0
         self.w_v = 0.0
+        self.style = "urban"
+        self.w_lo, self.w_hi = -3.5, 3.5  # road edges (w)
+        self.lane_w, self.n_lanes = 3.5, 1
+        self.crossings: list[tuple[float, float]] = []  # (u centre, half width) of side streets
+        self.road_albedo, self.terrain_albedo, self.patch_level = 0.33, 0.4, 0.85
+        self.marking = (True, False)  # centre / lane dashes, edge lines
+        self.salt = 0
 
     # -- frames -------------------------------------------------------------------------------
     def to_world(self, u, w):
@@ -293,19 +307,19 @@ def _albedo(rng, kind: str) -> float:
     r = rng.random()
     if kind == "building":
         if r < 0.1:
-            return rng.uniform(0.18, 0.3)
+            return rng.uniform(0.2, 0.32)
         if r < 0.9:
-            return rng.uniform(0.3, 0.62)
-        return rng.uniform(0.62, 0.85)
+            return rng.uniform(0.3, 0.6)
+        return rng.uniform(0.6, 0.85)
     if kind == "car":
-        if r < 0.22:
-            return rng.uniform(0.02, 0.1)   # black / dark paint: weak, often zero
-        if r < 0.65:
-            return rng.uniform(0.12, 0.4)
-        return rng.uniform(0.4, 0.8)        # white / silver
+        if r < 0.3:
+            return rng.uniform(0.02, 0.08)  # black / dark paint: weak, often zero
+        if r < 0.6:
+            return rng.uniform(0.15, 0.45)
+        return rng.uniform(0.45, 0.9)       # white / silver
     lo, hi = {
-        "foliage": (0.3, 0.43), "trunk": (0.32, 0.46), "pole": (0.12, 0.45), "person": (0.2, 0.6),
-        "fence": (0.18, 0.42), "wall": (0.3, 0.55), "metal": (0.35, 0.6), "sign": (0.85, 0.99),
+        "foliage": (0.33, 0.45), "trunk": (0.34, 0.48), "pole": (0.12, 0.45), "person": (0.25, 0.6),
+        "fence": (0.2, 0.45), "wall": (0.3, 0.55), "metal": (0.35, 0.6), "sign": (0.85, 0.99),
         "interior": (0.08, 0.4), "glass": (0.03, 0.15), "tyre": (0.02, 0.08), "plate": (0.8, 0.99),
     }[kind]
     return rng.uniform(lo, hi)
@@ -352,11 +366,12 @@ def _car(sc: _Scene, u, w, yaw, rng, kind=None):
 
 
 def _tree(sc: _Scene, u, w, rng, scale=1.0):
-    trunk_h = rng.uniform(1.4, 3.0) * scale
+    """Trunk + 1-3 overlapping volumetric crown ellipsoids (ragged, partly see-through)."""
+    trunk_h = rng.uniform(1.2, 2.8) * scale
     sc.cyl(u, w, rng.uniform(0.1, 0.28) * scale, 0.0, trunk_h + 1.0, TRUNK, _albedo(rng, "trunk"))
     foliage = _albedo(rng, "foliage")
     density = rng.uniform(1.2, 3.5)
-    crown_r = rng.uniform(1.5, 3.8) * scale
+    crown_r = rng.uniform(1.8, 4.2) * scale
     crown_h = rng.uniform(1.2, 2.2) * crown_r
     for _ in range(int(rng.integers(1, 4))):
         du, dw = rng.normal(0, 0.3 * crown_r, 2)
@@ -396,6 +411,11 @@ def _building_row(sc: _Scene, side: int, w_front: float, u_from: float, u_to: fl
         u = u1 + gap
         if any(a < u1 and u0 < b for a, b in gaps):
             continue
+        if style != "urban" and rng.random() < 0.25:  # a garden / park instead of a house
+            for _ in range(int(rng.integers(2, 6))):
+                uu, ww = rng.uniform(u0, u1), side * (w_front + rng.uniform(0, 12))
+                (_tree if rng.random() < 0.6 else _bush)(sc, uu, ww, rng)
+            continue
         depth = rng.uniform(8, 16)
         wc = side * (w_front + setback + 0.5 * depth)
         alb = _albedo(rng, "building")
@@ -413,7 +433,8 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
     """Random street layout around the vehicle (street frame: u along, w across, w = 0 centre line)."""
     height = lidar.mount_height_m + rng.normal(0.0, 0.04)
     sc = _Scene(rng, height)
-    style = str(rng.choice(["urban", "residential", "suburban", "rural"], p=[0.25, 0.45, 0.18, 0.12]))
+    style = str(rng.choice(["urban", "residential", "suburban", "rural"], p=[0.28, 0.5, 0.12, 0.1]))
+    sc.style = style
     sc.yaw = float(rng.normal(0.0, math.radians(3.0)))
     # Cross-section: lanes per direction, optional parking lane / shoulder per side.
     lane_w = rng.uniform(2.9, 3.6)
@@ -424,11 +445,16 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
     sc.lane_w, sc.n_lanes = lane_w, n_lanes
     ego_lane = int(rng.integers(0, n_lanes))
     sc.w_v = float(-(ego_lane + 0.5) * lane_w + rng.normal(0.0, 0.25))
-    sc.road_albedo = rng.uniform(0.27, 0.33)
-    sc.terrain_albedo = rng.uniform(0.33, 0.42)
+    sc.road_albedo = rng.uniform(0.31, 0.36)
+    sc.terrain_albedo = rng.uniform(0.36, 0.44)
+    sc.patch_level = rng.uniform(0.74, 0.9)  # share of dark asphalt patches: ~15 % .. ~3.5 %
     sc.marking = (rng.random() < 0.75, rng.random() < 0.5)  # centre / lane dashes, edge lines
     sc.salt = int(rng.integers(0, 2**31 - 1))
     far = 90.0
+
+    if not lidar.ego_mask:  # the recording car (roof, bonnet / boot) hides the steepest beams
+        sc.box(0.0, sc.w_v, 1.6, 1.3, 0.0, height - 0.4, EGO, 0.0)
+        sc.box(-0.3, sc.w_v, 4.4, 1.8, 0.0, height - 0.85, EGO, 0.0)
 
     def free(u, w, half_len=3.0, half_wid=1.4):
         """Outside the ego vehicle (about 4.5 m x 1.8 m around the sensor)."""
@@ -446,7 +472,7 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
         crossings.append((uc, half))
         gaps.append((uc - half - 2.0, uc + half + 2.0))
     sc.crossings = crossings
-    ends = (rng.uniform(35, 160), -rng.uniform(35, 160))  # T-junction / bend ahead and behind
+    ends = (rng.uniform(30, 110), -rng.uniform(30, 110))  # T-junction / bend ahead and behind
 
     for side in (+1, -1):
         edge = sc.w_hi if side > 0 else -sc.w_lo
@@ -458,7 +484,7 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
         verge = rng.uniform(0.8, 3.0) if rng.random() < p_verge else 0.0
         open_side = style == "rural" or (style == "suburban" and rng.random() < 0.5)
         if walk > 0.0:  # sidewalk segments; their street-facing face is the curb
-            alb = rng.uniform(0.28, 0.36)
+            alb = rng.uniform(0.31, 0.38)
             u = -far
             while u < far:
                 seg = rng.uniform(6, 14)
@@ -494,8 +520,8 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
             sc.cyl(rng.uniform(-50, 50), wp, rng.uniform(0.04, 0.1), 0.0, rng.uniform(0.8, 3.0), POLE,
                    _albedo(rng, "pole"))
         # Street trees.
-        if rng.random() < {"urban": 0.5, "residential": 0.75, "suburban": 0.7, "rural": 0.3}[style]:
-            spacing = rng.uniform(6, 16)
+        if rng.random() < {"urban": 0.55, "residential": 0.85, "suburban": 0.75, "rural": 0.35}[style]:
+            spacing = rng.uniform(5, 14)
             u = -far + rng.uniform(0, spacing)
             if verge > 0.0:
                 wt = edge + 0.5 * verge
@@ -516,9 +542,11 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
                 sc.box(0.0, side * (edge + 0.6), 2 * far, 0.08, zr - 0.3, zr, METAL, _albedo(rng, "metal"))
                 for u in np.arange(-far, far, 4.0):
                     sc.box(float(u), side * (edge + 0.65), 0.12, 0.12, 0.0, zr, METAL, _albedo(rng, "metal"))
-            for _ in range(int(rng.integers(4, 16))):
-                _bush(sc, rng.uniform(-60, 60), side * (w_edge + rng.uniform(1.0, 25.0)), rng)
-            w_line = w_edge + rng.uniform(6, 40)
+            for _ in range(int(rng.integers(6, 20))):
+                _bush(sc, rng.uniform(-60, 60), side * (w_edge + rng.uniform(1.0, 20.0)), rng)
+            for _ in range(int(rng.integers(2, 10))):  # scattered trees in the field
+                _tree(sc, rng.uniform(-60, 60), side * (w_edge + rng.uniform(2.0, 20.0)), rng)
+            w_line = w_edge + rng.uniform(5, 28)
             u = -far
             while u < far:
                 if rng.random() < 0.75:
@@ -529,13 +557,15 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
             continue
         if style == "urban":
             _building_row(sc, side, w_edge + rng.uniform(0.0, 1.5), -far, far, rng, "urban", gaps)
+            # The block behind, seen through gaps and alleys.
+            _building_row(sc, side, w_edge + rng.uniform(20, 35), -far, far, rng, "urban", gaps)
             continue
         # Residential: front yards with hedges / fences / walls / bushes / trees, then houses.
         yard = rng.uniform(2.0, 8.0)
         u = -far
         while u < far:
             seg = rng.uniform(8, 25)
-            kind = rng.choice(["hedge", "fence", "wall", "none"], p=[0.5, 0.2, 0.1, 0.2])
+            kind = rng.choice(["hedge", "fence", "wall", "none"], p=[0.5, 0.25, 0.1, 0.15])
             if not overlaps(u, u + seg, gaps):
                 wf = side * (w_edge + rng.uniform(0.1, 0.6))
                 if kind == "hedge":
@@ -553,9 +583,11 @@ def _build_scene(rng: np.random.Generator, lidar: _Lidar) -> _Scene:
                 wy = side * (w_edge + rng.uniform(0.8, yard + 2))
                 (_bush if rng.random() < 0.6 else _tree)(sc, uu, wy, rng)
         _building_row(sc, side, w_edge + yard, -far, far, rng, "houses", gaps)
-        for _ in range(int(rng.integers(4, 14))):  # gardens behind / between the houses
+        for _ in range(int(rng.integers(6, 18))):  # gardens behind / between the houses
             _tree(sc, rng.uniform(-80, 80), side * (w_edge + yard + rng.uniform(6, 25)), rng,
                   scale=rng.uniform(0.9, 1.5))
+        # The next street's houses behind the gardens.
+        _building_row(sc, side, w_edge + yard + rng.uniform(22, 40), -far, far, rng, "houses", gaps)
 
     # Cross streets: façades further down the side street, trees, a car or two.
     for uc, half in crossings:
@@ -616,8 +648,9 @@ def _windows(cx, cy, hx, hy, yaw, z0, z1, beams_desc, vmin, vmax, n_az, az0, mar
     px, py = -(c * cx + s * cy), -(-s * cx + c * cy)
     qx, qy = np.maximum(np.abs(px) - hx, 0.0), np.maximum(np.abs(py) - hy, 0.0)
     dmin = np.hypot(qx, qy)
-    corners_x = cx[:, None] + np.array([1, 1, -1, -1]) * (c * hx)[:, None] - np.array([1, -1, 1, -1]) * (s * hy)[:, None]
-    corners_y = cy[:, None] + np.array([1, 1, -1, -1]) * (s * hx)[:, None] + np.array([1, -1, 1, -1]) * (c * hy)[:, None]
+    sx, sy = np.array([1, 1, -1, -1]), np.array([1, -1, 1, -1])  # corner signs
+    corners_x = cx[:, None] + sx * (c * hx)[:, None] - sy * (s * hy)[:, None]
+    corners_y = cy[:, None] + sx * (s * hx)[:, None] + sy * (c * hy)[:, None]
     dmax = np.hypot(corners_x, corners_y).max(axis=1)
     ac = np.arctan2(cy, cx)
     rel = np.mod(np.arctan2(corners_y, corners_x) - ac[:, None] + np.pi, 2 * np.pi) - np.pi
@@ -641,36 +674,50 @@ def _windows(cx, cy, hx, hy, yaw, z0, z1, beams_desc, vmin, vmax, n_az, az0, mar
 
 
 def _pairs(b0, nb, j0, na, n_az):
-    """Enumerate (primitive, ray) candidate pairs inside each primitive's window."""
+    """Enumerate (primitive, ray) candidate pairs inside each primitive's window.
+
+    Returns (prim (M,), ray (M,)) with ray = beam * n_az + firing.
+    """
     n = nb * na
     total = int(n.sum())
     prim = np.repeat(np.arange(n.size), n)
-    start = np.cumsum(n) - n
-    local = np.arange(total) - start[prim]
-    width = na[prim]
-    bi = b0[prim] + local // width
-    ji = np.mod(j0[prim] + local % width, n_az)
-    return prim, bi * n_az + ji
+    local = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
+    q, r = np.divmod(local, np.repeat(np.maximum(na, 1), n))
+    ji = np.repeat(np.mod(j0, n_az), n) + r
+    ji -= n_az * (ji >= n_az)
+    return prim, (np.repeat(b0, n) + q) * n_az + ji
 
 
 class _Hits:
-    """Accumulates candidate hits: ray id, distance, cos(incidence), material, albedo, kind, prim."""
+    """Candidate hits: ray id, distance, cos(incidence), material, albedo, primitive kind, prim id."""
 
     def __init__(self):
         self.parts = []
 
     def add(self, ray, t, cos_i, mat, albedo, kind, prim):
         if ray.size:
-            self.parts.append((ray, t, cos_i, mat.astype(np.int64), albedo, np.full(ray.size, kind), prim))
+            self.parts.append((ray.astype(np.int64), np.asarray(t, np.float32), np.asarray(cos_i, np.float32),
+                               mat.astype(np.int64), np.asarray(albedo, np.float32),
+                               np.full(ray.size, kind, np.int64), prim.astype(np.int64)))
 
     def cat(self):
         if not self.parts:
-            e = np.zeros(0)
-            return e.astype(np.int64), e, e, e.astype(np.int64), e, e.astype(np.int64), e.astype(np.int64)
+            i, f = np.zeros(0, np.int64), np.zeros(0, np.float32)
+            return i, f, f, i, f, i, i
         return tuple(np.concatenate(col) for col in zip(*self.parts))
 
 
+def _gather_rays(rays, prim, ray, cx, cy, cz):
+    """Ray origin relative to each pair's primitive centre, and the ray direction (float32)."""
+    b = ray // rays["n_az"]
+    rx = rays["ox"][b] - cx[prim]
+    ry = rays["oy"][b] - cy[prim]
+    rz = rays["oz"][b] - cz[prim]
+    return rx, ry, rz, rays["dx"][ray], rays["dy"][ray], rays["dz"][ray]
+
+
 def _cast_boxes(boxes, rays, lidar_win, hits, rng, kind_id):
+    """Yaw-rotated boxes (slab test); volumetric ones (density > 0) by Beer-Lambert sampling."""
     if not len(boxes):
         return
     cx, cy, cz, hx, hy, hz, yaw = (boxes[:, k] for k in range(7))
@@ -678,35 +725,49 @@ def _cast_boxes(boxes, rays, lidar_win, hits, rng, kind_id):
     prim, ray = _pairs(b0, nb, j0, na, rays["n_az"])
     if not prim.size:
         return
-    o = rays["o"][ray // rays["n_az"]]
-    d = rays["d"][ray]
-    c, s = np.cos(yaw[prim]), np.sin(yaw[prim])
-    rx, ry, rz = o[:, 0] - cx[prim], o[:, 1] - cy[prim], o[:, 2] - cz[prim]
-    lp = np.stack([c * rx + s * ry, -s * rx + c * ry, rz], axis=1)
-    ld = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
-    h = np.stack([hx[prim], hy[prim], hz[prim]], axis=1)
-    ld = np.where(np.abs(ld) < 1e-12, 1e-12, ld)
-    inv = 1.0 / ld
-    t1, t2 = (-h - lp) * inv, (h - lp) * inv
-    tmin, tmax = np.minimum(t1, t2), np.maximum(t1, t2)
-    axis = np.argmax(tmin, axis=1)
-    t_in = np.max(tmin, axis=1)
-    t_out = np.min(tmax, axis=1)
+    f32 = np.float32
+    rx, ry, rz, dx, dy, dz = _gather_rays(rays, prim, ray, cx.astype(f32), cy.astype(f32), cz.astype(f32))
+    c, s = np.cos(yaw).astype(f32)[prim], np.sin(yaw).astype(f32)[prim]
+    t_in = np.full(prim.size, -np.inf, f32)
+    t_out = np.full(prim.size, np.inf, f32)
+    axis = np.zeros(prim.size, np.int8)
+    cos_i = np.zeros(prim.size, f32)
+
+    def slab(k, p, q, h, sel):
+        nonlocal t_in, t_out, axis, cos_i
+        q = np.where(np.abs(q) < 1e-9, f32(1e-9), q)
+        inv = f32(1.0) / q
+        mid = -p * inv
+        half = np.abs(h.astype(f32)[prim[sel]] * inv)
+        lo = mid - half
+        better = lo > t_in
+        t_in = np.where(better, lo, t_in)
+        axis = np.where(better, np.int8(k), axis)
+        cos_i = np.where(better, np.abs(q), cos_i)
+        t_out = np.minimum(t_out, mid + half)
+
+    all_ = slice(None)
+    slab(0, c * rx + s * ry, c * dx + s * dy, hx, all_)
+    slab(1, c * ry - s * rx, c * dy - s * dx, hy, all_)
+    # Only pairs that cross the footprint go on to the vertical slab.
+    sel = np.flatnonzero((t_in <= t_out) & (t_out > 0.05))
+    prim, ray, t_in, t_out, axis, cos_i = prim[sel], ray[sel], t_in[sel], t_out[sel], axis[sel], cos_i[sel]
+    slab(2, rz[sel], dz[sel], hz, all_)
     ok = (t_in <= t_out) & (t_in > 0.05)
-    density = boxes[prim, 9]
+    density = boxes[:, 9][prim]
     vol = density > 0
     if vol.any():  # Beer-Lambert penetration into hedges / fences
-        depth = -np.log(rng.random(prim.size) + 1e-12) / np.where(vol, density, 1.0)
+        depth = (-np.log(rng.random(prim.size) + 1e-12) / np.where(vol, density, 1.0)).astype(f32)
         ok &= ~vol | (depth < t_out - t_in)
-        t_in = np.where(vol, t_in + np.minimum(depth, np.maximum(t_out - t_in, 0.0)), t_in)
+        t_in = np.where(vol, t_in + depth, t_in)
+        cos_i = np.where(vol, rng.uniform(0.3, 1.0, prim.size).astype(f32), cos_i)
     idx = np.flatnonzero(ok)
-    cos_i = np.abs(np.take_along_axis(ld, axis[:, None], axis=1)[:, 0])
-    cos_i = np.where(vol, rng.uniform(0.3, 1.0, prim.size), cos_i)
     p = prim[idx]
     hits.add(ray[idx], t_in[idx], cos_i[idx], boxes[p, 7], boxes[p, 8], kind_id, p * 4 + axis[idx])
 
 
 def _cast_cylinders(cyls, rays, lidar_win, hits, kind_id):
+    """Vertical cylinders (poles, trunks, people); side surface only."""
     if not len(cyls):
         return
     cx, cy, z0, z1, r = (cyls[:, k] for k in range(5))
@@ -714,25 +775,25 @@ def _cast_cylinders(cyls, rays, lidar_win, hits, kind_id):
     prim, ray = _pairs(b0, nb, j0, na, rays["n_az"])
     if not prim.size:
         return
-    o = rays["o"][ray // rays["n_az"]]
-    d = rays["d"][ray]
-    px, py = o[:, 0] - cx[prim], o[:, 1] - cy[prim]
-    a = d[:, 0] ** 2 + d[:, 1] ** 2
-    b = px * d[:, 0] + py * d[:, 1]
-    c = px * px + py * py - r[prim] ** 2
+    f32 = np.float32
+    px, py, oz, dx, dy, dz = _gather_rays(rays, prim, ray, cx.astype(f32), cy.astype(f32), np.zeros(len(cx), f32))
+    a = np.maximum(dx * dx + dy * dy, f32(1e-12))
+    b = px * dx + py * dy
+    c = px * px + py * py - (r.astype(f32) ** 2)[prim]
     disc = b * b - a * c
-    a_safe = np.maximum(a, 1e-12)
-    t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a_safe
-    z = o[:, 2] + t * d[:, 2]
-    ok = (disc > 0) & (t > 0.05) & (z >= z0[prim]) & (z <= z1[prim])
+    t = (-b - np.sqrt(np.maximum(disc, f32(0.0)))) / a
+    z = oz + t * dz
+    ok = (disc > 0) & (t > 0.05) & (z >= z0.astype(f32)[prim]) & (z <= z1.astype(f32)[prim])
     idx = np.flatnonzero(ok)
-    nx, ny = px[idx] + t[idx] * d[idx, 0], py[idx] + t[idx] * d[idx, 1]
-    cos_i = np.abs(nx * d[idx, 0] + ny * d[idx, 1]) / np.maximum(np.hypot(nx, ny), 1e-9)
+    t = t[idx]
+    nx, ny = px[idx] + t * dx[idx], py[idx] + t * dy[idx]
+    cos_i = np.abs(nx * dx[idx] + ny * dy[idx]) / np.maximum(np.hypot(nx, ny) * np.sqrt(a[idx]), f32(1e-9))
     p = prim[idx]
-    hits.add(ray[idx], t[idx], cos_i, cyls[p, 5], cyls[p, 6], kind_id, p)
+    hits.add(ray[idx], t, cos_i, cyls[p, 5], cyls[p, 6], kind_id, p)
 
 
 def _cast_ellipsoids(ells, rays, lidar_win, hits, rng, kind_id):
+    """Yaw-rotated ellipsoids; volumetric ones (crowns, bushes) return ragged, partly see-through."""
     if not len(ells):
         return
     cx, cy, cz, ex, ey, ez, yaw = (ells[:, k] for k in range(7))
@@ -740,23 +801,22 @@ def _cast_ellipsoids(ells, rays, lidar_win, hits, rng, kind_id):
     prim, ray = _pairs(b0, nb, j0, na, rays["n_az"])
     if not prim.size:
         return
-    o = rays["o"][ray // rays["n_az"]]
-    d = rays["d"][ray]
-    c, s = np.cos(yaw[prim]), np.sin(yaw[prim])
-    rx, ry, rz = o[:, 0] - cx[prim], o[:, 1] - cy[prim], o[:, 2] - cz[prim]
-    inv = 1.0 / np.stack([ex[prim], ey[prim], ez[prim]], axis=1)
-    lp = np.stack([c * rx + s * ry, -s * rx + c * ry, rz], axis=1) * inv
-    ld = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1) * inv
-    a = np.sum(ld * ld, axis=1)
-    b = np.sum(lp * ld, axis=1)
-    cc = np.sum(lp * lp, axis=1) - 1.0
+    f32 = np.float32
+    rx, ry, rz, dx, dy, dz = _gather_rays(rays, prim, ray, cx.astype(f32), cy.astype(f32), cz.astype(f32))
+    c, s = np.cos(yaw).astype(f32)[prim], np.sin(yaw).astype(f32)[prim]
+    ix, iy, iz = (f32(1.0) / ex.astype(f32))[prim], (f32(1.0) / ey.astype(f32))[prim], (f32(1.0) / ez.astype(f32))[prim]
+    px, py, pz = (c * rx + s * ry) * ix, (c * ry - s * rx) * iy, rz * iz
+    qx, qy, qz = (c * dx + s * dy) * ix, (c * dy - s * dx) * iy, dz * iz
+    a = qx * qx + qy * qy + qz * qz
+    b = px * qx + py * qy + pz * qz
+    cc = px * px + py * py + pz * pz - f32(1.0)
     disc = b * b - a * cc
-    sq = np.sqrt(np.maximum(disc, 0.0))
+    sq = np.sqrt(np.maximum(disc, f32(0.0)))
     t_in, t_out = (-b - sq) / a, (-b + sq) / a
     ok = (disc > 0) & (t_in > 0.05)
-    density = ells[prim, 9]
+    density = ells[:, 9][prim]
     vol = density > 0
-    depth = -np.log(rng.random(prim.size) + 1e-12) / np.where(vol, density, 1.0)
+    depth = (-np.log(rng.random(prim.size) + 1e-12) / np.where(vol, density, 1.0)).astype(f32)
     ok &= ~vol | (depth < t_out - t_in)
     t = np.where(vol, t_in + depth, t_in)
     idx = np.flatnonzero(ok)
@@ -777,10 +837,13 @@ def _ground_material(sc: _Scene, x, y, rng):
     mat = np.where(on_road, ROAD, TERRAIN)
     base = np.where(on_road, sc.road_albedo, sc.terrain_albedo)
     tex = _value_noise(x, y, 2.5, sc.salt) - 0.5
-    alb = base * (1.0 + 0.5 * tex)
-    # Tar repairs, wet or oily patches: dark enough that KITTI reports zero.
-    patches = _value_noise(x, y, 2.0, sc.salt + 1) > 0.84
-    alb = np.where(on_road & patches, alb * 0.05, alb)
+    alb = base * (1.0 + 0.2 * tex)
+    # Worn / patched asphalt with soft edges, and tar repairs, wet or oily patches dark enough
+    # that KITTI often reports zero: together a long dark tail like KITTI's road returns.
+    worn = np.clip((_value_noise(x, y, 1.2, sc.salt + 2) - 0.62) / 0.2, 0.0, 1.0)
+    alb = alb * (1.0 - 0.1 * worn * on_road)
+    patches = _value_noise(x, y, 2.0, sc.salt + 1) > sc.patch_level
+    alb = np.where(on_road & patches, alb * 0.15, alb)
     centre_dash, edge_lines = sc.marking
     along = ~in_cross
     mark = np.zeros(u.shape, bool)
@@ -800,14 +863,14 @@ def _ground_material(sc: _Scene, x, y, rng):
 
 
 def _cast(sc: _Scene, lidar: _Lidar, rng: np.random.Generator):
-    """Cast every firing; returns per-ray (B, A) arrays of the first return (inf = none)."""
+    """Cast every firing; returns per-ray (B, A) arrays of the first return (t = inf: none)."""
     elev = np.deg2rad(np.asarray(lidar.elevations_deg))
     elev = elev + rng.normal(0.0, np.deg2rad(0.01), elev.size)
     n_b, n_az = elev.size, lidar.azimuth_steps
     az0 = rng.uniform(0, 2 * np.pi / n_az)
     az = az0 + 2 * np.pi * np.arange(n_az) / n_az
-    # KITTI's points show each beam's elevation wandering smoothly with azimuth (by up to ~0.5°,
-    # different per recording): a random low-order distortion common to all beams.
+    # KITTI's lower-block points wander in elevation along the turn (0.7-1.5° p5-p95, different
+    # per recording): a random low-order distortion, scaled per beam.
     amp = np.abs(rng.normal(0.0, 1.0, 2)) * rng.uniform(0.5, 1.3)
     phase = rng.uniform(0, 2 * np.pi, 2)
     wobble = amp[0] * np.cos(az - phase[0]) + amp[1] * np.cos(2 * az - phase[1])
@@ -815,14 +878,17 @@ def _cast(sc: _Scene, lidar: _Lidar, rng: np.random.Generator):
     elev2d = elev[:, None] + scale[:, None] * wobble[None, :]
     # Directions in the sensor frame, then into the world frame (vehicle roll / pitch).
     ce = np.cos(elev2d)
-    d_s = np.stack([ce * np.cos(az)[None], ce * np.sin(az)[None], np.sin(elev2d)], -1)
+    d_s = np.stack([(ce * np.cos(az)[None]).ravel(), (ce * np.sin(az)[None]).ravel(), np.sin(elev2d).ravel()])
     tilt = rng.normal(0.0, math.radians(0.3), 2)  # vehicle roll / pitch on its suspension
     rot = _rotation(*tilt)
-    d_w = (d_s.reshape(-1, 3) @ rot.T)
-    off = np.asarray(lidar.offsets_m)
-    o_s = np.stack([np.zeros(n_b), np.zeros(n_b), off], axis=1)
-    o_w = o_s @ rot.T
-    rays = {"o": o_w, "d": d_w, "n_az": n_az}
+    d_w = rot @ d_s  # (3, B*A)
+    off = np.asarray(lidar.offsets_m, dtype=np.float64)
+    o_w = rot @ np.stack([np.zeros(n_b), np.zeros(n_b), off])  # (3, B) laser origins
+    f32 = np.float32
+    rays = {
+        "ox": o_w[0].astype(f32), "oy": o_w[1].astype(f32), "oz": o_w[2].astype(f32),
+        "dx": d_w[0].astype(f32), "dy": d_w[1].astype(f32), "dz": d_w[2].astype(f32), "n_az": n_az,
+    }
     margin = abs(tilt).max() + amp.sum() * scale.max(initial=0.0) + math.radians(0.3)
 
     def lidar_win(cx, cy, hx, hy, yaw, z0, z1):
@@ -834,38 +900,41 @@ def _cast(sc: _Scene, lidar: _Lidar, rng: np.random.Generator):
     _cast_cylinders(cyls, rays, lidar_win, hits, 2)
     _cast_ellipsoids(ells, rays, lidar_win, hits, rng, 3)
 
-    # Ground plane z = -H + gx x + gy y for every ray.
+    # Ground plane n . p = -H n_z (z = -H + gx x + gy y) for every ray.
     n = np.array([-sc.gx, -sc.gy, 1.0])
     n /= np.linalg.norm(n)
-    oz = np.repeat(o_w, n_az, axis=0)
-    denom = d_w @ n
-    num = -(sc.height + oz @ n * 0.0) * n[2] - (oz @ n)  # plane through (0, 0, -H)
+    denom = n @ d_w  # (B*A,)
+    num = np.repeat(-sc.height * n[2] - n @ o_w, n_az)
     with np.errstate(divide="ignore", invalid="ignore"):
         tg = np.where(denom < -1e-6, num / denom, np.inf)
-    ray_g = np.flatnonzero(np.isfinite(tg) & (tg > 0.05) & (tg < lidar.max_range_m * 1.2))
-    p = oz[ray_g] + tg[ray_g, None] * d_w[ray_g]
-    gmat, galb = _ground_material(sc, p[:, 0], p[:, 1], rng)
-    hits.add(ray_g, tg[ray_g], np.abs(denom[ray_g]), gmat, galb, 0, np.zeros(ray_g.size, np.int64))
+    ray_g = np.flatnonzero((tg > 0.05) & (tg < lidar.max_range_m * 1.2))
+    b_g = ray_g // n_az
+    gx = o_w[0, b_g] + tg[ray_g] * d_w[0, ray_g]
+    gy = o_w[1, b_g] + tg[ray_g] * d_w[1, ray_g]
+    gmat, galb = _ground_material(sc, gx, gy, rng)
+    hits.add(ray_g, tg[ray_g].astype(f32), np.abs(denom[ray_g]), gmat, galb, 0, np.zeros(ray_g.size, np.int64))
 
+    # First return per ray.
     ray, t, cos_i, mat, alb, kind, prim = hits.cat()
     n_rays = n_b * n_az
-    best = np.full(n_rays, np.inf)
+    best = np.full(n_rays, np.inf, f32)
     np.minimum.at(best, ray, t)
     win = np.flatnonzero(t == best[ray])
-    out = {
-        "t": best.reshape(n_b, n_az),
-        "cos": np.zeros(n_rays), "mat": np.full(n_rays, -1, np.int64), "alb": np.zeros(n_rays),
-        "kind": np.full(n_rays, -1, np.int64), "prim": np.zeros(n_rays, np.int64),
-    }
-    for key, val in (("cos", cos_i), ("mat", mat), ("alb", alb), ("kind", kind), ("prim", prim)):
-        out[key][ray[win]] = val[win]
-        out[key] = out[key].reshape(n_b, n_az)
-    out.update(elev=elev, elev2d=elev2d, az=az, rot=rot, o_w=o_w, d_w=d_w.reshape(n_b, n_az, 3), boxes=boxes)
+    out = {"t": best.astype(np.float64).reshape(n_b, n_az)}
+    for key, val, fill in (("cos", cos_i, 0.0), ("mat", mat, -1), ("alb", alb, 0.0), ("kind", kind, -1),
+                           ("prim", prim, 0)):
+        arr = np.full(n_rays, fill, dtype=np.float64 if isinstance(fill, float) else np.int64)
+        arr[ray[win]] = val[win]
+        out[key] = arr.reshape(n_b, n_az)
+    out.update(elev=elev, elev2d=elev2d, az=az, o_w=o_w, d_w=d_w, boxes=boxes)
     return out
 
 
 def _apply_windows(cast, sc: _Scene, rng):
-    """Building hits on window cells become glass: dropped, dim, or the room behind."""
+    """Façade detail on building hits: relief (cornices, bumps) and windows.
+
+    Window cells become glass, recessed a little and often dropped later, or show the room behind.
+    """
     boxes = cast["boxes"]
     sel = np.flatnonzero((cast["kind"].ravel() == 1) & (cast["mat"].ravel() == BUILDING))
     if not sel.size:
@@ -875,12 +944,18 @@ def _apply_windows(cast, sc: _Scene, rng):
     period, frac = boxes[p, 10], boxes[p, 11]
     t = cast["t"].ravel()[sel]
     b = sel // cast["t"].shape[1]
-    hit = cast["o_w"][b] + t[:, None] * cast["d_w"].reshape(-1, 3)[sel]
+    hit = cast["o_w"][:, b].T + t[:, None] * cast["d_w"][:, sel].T
     c, s = np.cos(boxes[p, 6]), np.sin(boxes[p, 6])
     rx, ry = hit[:, 0] - boxes[p, 0], hit[:, 1] - boxes[p, 1]
     along = np.where(axis == 1, c * rx + s * ry, -s * rx + c * ry)
     zz = hit[:, 2] - (boxes[p, 2] - boxes[p, 5]) - 0.4  # height above ground
     in_floor = np.mod(zz, 3.0)
+    # Relief along the wall normal [m]: bumps of a few cm, cornices / sills at each floor level;
+    # the ray's range changes by relief / cos(incidence).
+    cos_w = np.maximum(cast["cos"].ravel()[sel], 0.3)
+    bumps = 0.08 * (_value_noise(along, zz, 0.7, sc.salt + 5) - 0.5)
+    cornice = np.where((in_floor < 0.3) & (zz > 2.0) & (axis < 2), -0.12, 0.0)
+    cast["t"].reshape(-1)[sel] += (bumps + cornice) / cos_w
     win = (period > 0) & (axis < 2) & (zz > 0.6) & (in_floor > 0.8) & (in_floor < 2.4)
     win &= np.mod(along, np.maximum(period, 1e-3)) < frac * period
     # Some windows are closed (blinds, curtains) and look like the wall.
@@ -896,7 +971,8 @@ def _apply_windows(cast, sc: _Scene, rng):
     cos_i = cast["cos"].reshape(-1)
     inside = u < 0.45  # see through the glass into the room
     mat[idx] = np.where(inside, INTERIOR, GLASS)
-    tt[idx] = np.where(inside, tt[idx] + rng.uniform(0.3, 6.0, idx.size), tt[idx])
+    recess = rng.uniform(0.08, 0.3, idx.size) / np.maximum(cos_i[idx], 0.3)
+    tt[idx] = tt[idx] + np.where(inside, rng.uniform(0.3, 6.0, idx.size), recess)
     alb[idx] = np.where(inside, rng.uniform(0.08, 0.4, idx.size), rng.uniform(0.03, 0.15, idx.size))
     cos_i[idx] = np.where(inside, rng.uniform(0.3, 1.0, idx.size), cos_i[idx])
 
@@ -907,58 +983,68 @@ def _range_falloff(d):
 
 
 def _shade(cast, sc: _Scene, lidar: _Lidar, rng):
-    """Returns (B, A) range [m, inf = no return] and reflectance [0, 1]."""
-    t = cast["t"].copy()
-    n_b, n_az = t.shape
-    mat = np.maximum(cast["mat"], 0)
-    valid = np.isfinite(t) & (t <= lidar.max_range_m) & (t >= lidar.min_range_m)
-    # Range noise and beam divergence: where the depth jumps between neighbouring firings the
-    # footprint straddles both surfaces and the sensor reports a mixed point or nothing.
-    t_noisy = t + rng.normal(0.0, lidar.range_noise_m, t.shape)
-    left = np.roll(t, 1, axis=1)
-    right = np.roll(t, -1, axis=1)
-    for nb in (left, right):
-        jump = np.isfinite(t) & (nb - t > np.maximum(0.6, 0.08 * t))  # t is the near side
-        u = rng.random(t.shape)
-        mixed = jump & (u < 0.12) & np.isfinite(nb)
-        t_noisy = np.where(mixed, t + (nb - t) * rng.uniform(0.1, 0.9, t.shape), t_noisy)
-        valid &= ~(jump & (u > 0.12) & (u < 0.2))
-    t = np.where(valid, t_noisy, np.inf)
-    albedo = cast["alb"] * (1.0 + _TEXTURE[mat] * rng.normal(0.0, 1.0, t.shape))
+    """Sensor effects on the first returns.
+
+    Returns:
+      idx: (N,) flat indices (beam * A + firing) of the rays that report a point, in order.
+      rng_m: (N,) range [m]; refl: (N,) reflectance in [0, 0.99], 0.01 steps.
+    """
+    t_grid = cast["t"]
+    n_b, n_az = t_grid.shape
+    f32 = np.float32
+    hit = np.isfinite(t_grid) & (t_grid <= lidar.max_range_m) & (t_grid >= lidar.min_range_m)
+    # Beam divergence: where the depth jumps between neighbouring firings the footprint straddles
+    # both surfaces and the sensor reports a mixed point (12 %) or nothing (8 %) on the near side.
+    far = np.where(np.isfinite(t_grid), t_grid, 1e4)
+    mix_to = np.zeros(t_grid.shape)
+    lost = np.zeros(t_grid.shape, bool)
+    for shift in (1, -1):
+        nb = np.roll(far, shift, axis=1)
+        jump = hit & (nb - far > np.maximum(0.6, 0.08 * far))
+        j = np.flatnonzero(jump)
+        u = rng.random(j.size)
+        mix = j[(u < 0.12) & (nb.ravel()[j] < 1e4)]
+        mix_to.ravel()[mix] = nb.ravel()[mix]
+        lost.ravel()[j[(u >= 0.12) & (u < 0.2)]] = True
+    idx = np.flatnonzero(hit & ~lost)
+    n = idx.size
+    t = t_grid.ravel()[idx]
+    mixed = mix_to.ravel()[idx] > 0
+    t = np.where(mixed, t + (mix_to.ravel()[idx] - t) * rng.uniform(0.1, 0.9, n), t)
+    beam = idx // n_az
+    t = t + lidar.range_noise_m * rng.standard_normal(n, dtype=f32)
+    if lidar.range_bias_m:
+        t = t + np.asarray(lidar.range_bias_m)[beam]
+    mat = np.maximum(cast["mat"].ravel()[idx], 0)
+    albedo = cast["alb"].ravel()[idx] * (1.0 + _TEXTURE[mat] * rng.standard_normal(n, dtype=f32))
     albedo = np.clip(albedo, 0.0, 1.2)
     k = _INCIDENCE[mat]
-    cos_i = np.clip(cast["cos"], 0.0, 1.0)
+    cos_i = np.clip(cast["cos"].ravel()[idx], 0.0, 1.0)
     eff = albedo * (1.0 - k + k * cos_i)
     # Detection: returned power ~ albedo * cos / range^2 against a threshold (10 % targets fade
     # out near 50 m, bright ones reach 120 m), plus material drops and a little random loss.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        power = np.log(np.maximum(albedo * (0.3 + 0.7 * cos_i), 1e-6) / np.maximum(t, 1.0) ** 2)
-    p_det = 1.0 / (1.0 + np.exp(-(power - math.log(2.5e-5)) / 0.5))
-    p_det *= 1.0 - _DROP[mat]
-    p_det *= 0.985
-    valid = np.isfinite(t) & (rng.random(t.shape) < p_det)
-    # KITTI car occluding the lowest beams.
-    if lidar.ego_sectors:
-        azd = np.degrees(np.arctan2(np.sin(cast["az"]), np.cos(cast["az"])))
-        e_deg = np.degrees(cast["elev"])
-        for a0, a1, e_max, p in lidar.ego_sectors:
-            # A fixed occluder covering the middle fraction p of the sector, with a rounded
-            # silhouette (its top edge sinks by 2.5° towards the sides).
-            half = 0.5 * p * (a1 - a0)
-            mid = 0.5 * (a0 + a1)
-            rel = np.abs(np.mod(azd - mid + 180.0, 360.0) - 180.0) / half
-            top = np.where(rel < 1.0, e_max - 2.5 * rel**2, -90.0)
-            valid &= ~(e_deg[:, None] <= top[None, :])
+    power = np.log(np.maximum(albedo * (0.3 + 0.7 * cos_i), 1e-6) / np.maximum(t, 1.0) ** 2)
+    p_det = (1.0 - _DROP[mat]) * 0.985 / (1.0 + np.exp(-(power - math.log(2.5e-5)) / 0.5))
+    keep = rng.random(n, dtype=f32) < p_det
+    # The recording car hiding parts of the lowest beams.
+    if lidar.ego_mask:
+        azd = np.degrees(cast["az"])[idx % n_az]  # in [0, 360)
+        for a0, a1, first, last in lidar.ego_mask:
+            keep &= ~((beam >= first) & (beam <= last) & (np.mod(azd - a0, 360.0) < (a1 - a0)))
     # Reflectance as KITTI stores it (0.01 steps).
-    gain = np.asarray(lidar.gains)[:, None] if lidar.gains else np.ones((n_b, 1))
-    refl = gain * eff * _range_falloff(t) + rng.normal(0.0, 0.012, t.shape)
-    # KITTI reports zero intensity for most far returns, many very near ones, and a few per cent
-    # of all returns (more on its low-gain lasers).
-    p_zero = 1.0 / (1.0 + np.exp(-(t - 47.0) / 8.0)) + np.clip((3.8 - t) / 1.6, 0.0, 0.85)
-    p_zero = p_zero + 0.025 + 0.35 * np.maximum(1.0 - gain, 0.0)
-    refl = np.where(rng.random(t.shape) < p_zero, 0.0, refl)
-    refl = np.floor(np.clip(refl, 0.0, 0.99) * 100.0 + 1e-6) / 100.0
-    return np.where(valid, t, np.inf), refl
+    gain = np.asarray(lidar.gains)[beam] if lidar.gains else 1.0
+    refl = gain * eff * _range_falloff(t) + 0.012 * rng.standard_normal(n, dtype=f32)
+    # KITTI reports zero intensity for most far returns and many very near ones, in patches
+    # (cells of 2 beams x 6 firings here), and returns weaker than ~0.04 as zero (it has almost
+    # no 0.01-0.02 values).
+    p_zero = 1.0 / (1.0 + np.exp(-(t - 46.0) / 8.0)) + np.clip((4.8 - t) / 2.0, 0.0, 0.85)
+    firing = idx % n_az
+    u_cell = _hash_noise(beam // 2, (firing + sc.salt % 6) // 6, sc.salt + 11)
+    u_pix = rng.random(n)
+    zero = ((u_cell < p_zero) & (u_pix < 0.85)) | (u_pix < 0.15 * p_zero + 0.003)
+    zero |= refl < rng.uniform(0.02, 0.05, n)
+    refl = np.where(zero, 0.0, np.floor(np.clip(refl, 0.0, 0.99) * 100.0 + 1e-6) / 100.0)
+    return idx[keep], t[keep], refl[keep]
 
 
 def _check_seed(seed) -> int:
@@ -980,20 +1066,18 @@ def _generate(seed, sensor: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     scene = _build_scene(rng, lidar)
     cast = _cast(scene, lidar, rng)
     _apply_windows(cast, scene, rng)
-    rng_range, refl = _shade(cast, scene, lidar, rng)
-    keep = np.isfinite(rng_range)
-    t = rng_range[keep]
-    b = np.nonzero(keep)[0]
-    elev = cast["elev2d"][keep]
-    az = np.broadcast_to(cast["az"][None, :], keep.shape)[keep]
-    off = np.asarray(lidar.offsets_m)[b]
+    idx, t, refl = _shade(cast, scene, lidar, rng)
+    n_az = lidar.azimuth_steps
+    beam = idx // n_az
+    elev = cast["elev2d"].ravel()[idx]
+    az = cast["az"][idx % n_az]
     ce = np.cos(elev)
-    pts = np.empty((t.size, 4), dtype=np.float32)
+    pts = np.empty((idx.size, 4), dtype=np.float32)
     pts[:, 0] = t * ce * np.cos(az)
     pts[:, 1] = t * ce * np.sin(az)
-    pts[:, 2] = off + t * np.sin(elev)
-    pts[:, 3] = refl[keep]
-    return pts, b, cast["mat"][keep]
+    pts[:, 2] = np.asarray(lidar.offsets_m)[beam] + t * np.sin(elev)
+    pts[:, 3] = refl
+    return pts, beam, cast["mat"].ravel()[idx]
 
 
 def synthetic_scan(seed: int, sensor: str = "hdl64e") -> np.ndarray:
