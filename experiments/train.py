@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learning-rate", type=float, default=None, help="peak learning rate (default: the config's)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default: the config's)")
     p.add_argument("--log-every", type=int, default=None, help="steps between log lines (default: the config's)")
-    p.add_argument("--synthetic-scans", type=int, default=512, help="size of the synthetic training pool (cached in memory)")
+    p.add_argument("--synthetic-scans", type=int, default=1024, help="size of the synthetic training pool (cached in memory)")
     p.add_argument("--eval-scans", type=int, default=4, help="held-out scans for the final 4x score (0: skip)")
     p.add_argument("--eval-steps", type=int, default=8, help="sampling steps for the final score")
     p.add_argument("--skip-bad", action="store_true", help="skip and count unreadable scans instead of stopping")

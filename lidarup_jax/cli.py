@@ -6,7 +6,7 @@
     lidarup show dense/scan.ply -o pics/ --sensor hdl32e --ratio 2
     lidarup show --compare scans/scan.pcd.bin dense/scan.bin -o pics/ --sensor hdl32e --ratio 2
     lidarup info [CKPT]
-    lidarup convert-r2dm r2dm.pth converted/ [--weights]
+    lidarup convert-r2dm r2dm.pth converted/ [--weights] [--conditional]
 
 Two situations (``--mode``; the default ``auto`` picks sparse when the sensor has fewer beams
 than the model has rows, thin when it has as many):
@@ -891,7 +891,7 @@ def _cmd_convert(args) -> int:
 
     if not Path(args.checkpoint).is_file():
         raise CLIError(f"{args.checkpoint}: no such file")
-    argv = [args.checkpoint, args.outdir] + (["--weights"] if args.weights else [])
+    argv = [args.checkpoint, args.outdir] + (["--weights"] if args.weights else []) + (["--conditional"] if args.conditional else [])
     try:
         with _quiet_absl():
             return int(r2dm_import.main(argv) or 0)
@@ -1000,6 +1000,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("checkpoint", metavar="CKPT.pth")
     c.add_argument("outdir", metavar="OUTDIR")
     c.add_argument("--weights", action="store_true", help="use the raw training weights instead of the EMA weights")
+    c.add_argument("--conditional", action="store_true",
+                   help="a Fast-LiDAR (conditional) checkpoint; default: an unconditional R2DM model (run with RePaint)")
     c.set_defaults(handler=_cmd_convert)
     return p
 

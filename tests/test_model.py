@@ -22,14 +22,20 @@ from lidarup_jax.projection import ray_angles
 SMALL = Config(
     name="small",
     image=ImageSpec(height=16, width=64),
-    model=ModelConfig(base_channels=8, channel_multipliers=(1, 2, 2), num_res_blocks=1, attention_levels=(False, False, True), num_groups=4, num_heads=2),
+    model=ModelConfig(base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1, attention_levels=(False, True), num_groups=4, num_heads=2),
+)
+# one level, attention there, a skip conv in up_0 (16 -> 8): every module kind, cheapest compile
+ONE_LEVEL = Config(
+    name="one-level",
+    image=ImageSpec(height=4, width=8),
+    model=ModelConfig(base_channels=8, channel_multipliers=(2,), num_res_blocks=1, attention_levels=(True,), num_groups=4, num_heads=2),
 )
 
 
 def _perturbed(params: ModelParams) -> ModelParams:
     """Zero-initialised layers made non-zero so every layer shows in the output."""
     return params.replace_weights(
-        jax.tree_util.tree_map(lambda w: w + 0.03 * jnp.cos(jnp.arange(w.size, dtype=jnp.float32).reshape(w.shape)), params.weights)
+        jax.tree_util.tree_map(lambda w: jnp.asarray(w + 0.03 * np.cos(np.arange(w.size, dtype=np.float32).reshape(w.shape))), params.weights)
     )
 
 
@@ -100,13 +106,15 @@ def test_init_is_deterministic_per_key(small):
     init_params(SMALL, jax.random.PRNGKey(0))
 
 
-def test_direct_init_matches_module_init_structure(small):
+def test_direct_init_matches_module_init_structure():
     """init_params draws leaves directly; the Linen module's own init gives the same tree,
     with the same zero / one leaves."""
-    unet = build_unet(SMALL.model, 16, 64)
-    x, lam = _inputs(SMALL, 1)
-    v = jax.jit(unet.init)(jax.random.key(0, impl="rbg"), x, lam, small.coords)["params"]
-    ours, theirs = _leaves(small.weights), _leaves(v)
+    params = init_params(ONE_LEVEL, jax.random.key(0))
+    unet = build_unet(ONE_LEVEL.model, 4, 8)
+    x, lam = _inputs(ONE_LEVEL, 1)
+    v = jax.jit(unet.init)(jax.random.key(0, impl="rbg"), x, lam, params.coords)["params"]
+    assert "skip" in v["up_0"]["res_0"] and "attn" in v["down_0"] and "attn" in v["up_0"]
+    ours, theirs = _leaves(params.weights), _leaves(v)
     assert ours.keys() == theirs.keys()
     for k in ours:
         assert ours[k].shape == theirs[k].shape, k
@@ -114,7 +122,7 @@ def test_direct_init_matches_module_init_structure(small):
             assert not np.any(theirs[k]), k
         if np.all(ours[k] == 1):
             assert np.all(theirs[k] == 1), k
-    assert jax.tree_util.tree_map(lambda s: s.shape, weight_shapes(SMALL)) == jax.tree_util.tree_map(jnp.shape, v)
+    assert jax.tree_util.tree_map(lambda s: s.shape, weight_shapes(ONE_LEVEL)) == jax.tree_util.tree_map(jnp.shape, v)
 
 
 def test_output_shape_and_zero_at_init(small, jdenoise):
@@ -136,10 +144,10 @@ def test_cached_coord_term_equals_denoise(small_live, jdenoise):
 
 def test_width_roll_equivariance(small_live, jdenoise):
     """Circular padding everywhere: rolling the image *and* its ray angles by a multiple of the
-    total downsampling (4 here) rolls the output. Rolling the image alone is not an
+    total downsampling (2 here) rolls the output. Rolling the image alone is not an
     equivariance (the coordinate features pin the azimuth)."""
     x, lam = _inputs(SMALL)
-    shift = 8
+    shift = 6
     eps = np.asarray(jdenoise(small_live, x, lam))
     rolled = small_live.replace(coords=jnp.roll(small_live.coords, shift, axis=1))
     eps_r = np.asarray(jdenoise(rolled, jnp.roll(x, shift, axis=2), lam))
@@ -148,20 +156,20 @@ def test_width_roll_equivariance(small_live, jdenoise):
     assert np.abs(eps_x_only - np.roll(eps, shift, axis=2)).max() > 1e-3
 
 
-def test_crop_coords(small_live):
+def test_crop_coords(small_live, jdenoise):
     """Azimuth crops (training) pass their slice of the angle table."""
     x, lam = _inputs(SMALL)
     crop = x[:, :, 16:48]
-    eps = denoise(small_live, crop, lam, coords=small_live.coords[:, 16:48])
+    eps = jdenoise(small_live, crop, lam, coords=small_live.coords[:, 16:48])
     assert eps.shape == crop.shape
 
 
-def test_bfloat16_mode_runs(small_live):
+def test_bfloat16_mode_runs(small_live, jdenoise):
     cfg = dataclasses.replace(SMALL, model=dataclasses.replace(SMALL.model, compute_dtype="bfloat16"))
     p16 = ModelParams(weights=small_live.weights, coords=small_live.coords, config=cfg)
     x, lam = _inputs(SMALL)
     eps16 = jax.jit(denoise)(p16, x, lam)
-    eps32 = jax.jit(denoise)(small_live, x, lam)
+    eps32 = jdenoise(small_live, x, lam)
     assert eps16.dtype == jnp.float32 and eps16.shape == x.shape
     assert np.all(np.isfinite(np.asarray(eps16)))
     assert float(jnp.max(jnp.abs(eps16 - eps32))) < 0.05 * float(jnp.max(jnp.abs(eps32)))
@@ -176,7 +184,7 @@ def test_bad_inputs_raise(small):
     with pytest.raises(ValueError, match="log_snr"):
         denoise(small, x, lam[:1])
     with pytest.raises(ValueError, match="divisible"):
-        denoise(small, x[:, :, :62], lam)
+        denoise(small, x[:, :, :63], lam)
     with pytest.raises(ValueError, match="coords"):
         denoise(small, x[:, :, :32], lam)
     with pytest.raises(ValueError, match="coord_term"):

@@ -10,7 +10,7 @@ import pytest
 
 from lidarup_jax import unet
 from lidarup_jax.config import Config, ImageSpec, ModelConfig
-from lidarup_jax.model import init_weights
+from lidarup_jax.model import build_unet, init_weights
 
 RNG = np.random.default_rng(0)
 
@@ -144,20 +144,27 @@ def test_group_norm_matches_numpy():
 MICRO = ModelConfig(base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1, attention_levels=(False, True), num_groups=4, num_heads=2)
 
 
+_JITTED = {}
+
+
 def _apply(m, v, *args, method=None):
-    return jax.jit(lambda v, *a: m.apply(v, *a, method=method))(v, *args)
+    """Jitted ``m.apply`` (one compilation per module and method)."""
+    key = (m, method)
+    if key not in _JITTED:
+        _JITTED[key] = jax.jit(lambda v, *a: m.apply(v, *a, method=method))
+    return _JITTED[key](v, *args)
 
 
 def _init(cfg, h=8, w=32, perturb=True):
     """Module, variables (drawn by `init_weights`, which mirrors the module's initialisers
     without compiling `init`), and inputs."""
-    m = unet.EfficientUNet(cfg, h, w)
+    m = build_unet(cfg, h, w)  # cached: equal configs share one module (and compilation)
     x = jnp.asarray(RNG.normal(size=(2, h, w, cfg.data_channels)).astype(np.float32))
     lam = jnp.array([-3.0, 4.0])
     coords = jnp.asarray(RNG.uniform(-1, 1, size=(h, w, 2)).astype(np.float32))
     v = {"params": init_weights(Config(image=ImageSpec(height=h, width=w), model=cfg), jax.random.key(0))}
     if perturb:  # make the zero-initialised layers non-zero so every path shows in the output
-        v = jax.tree_util.tree_map(lambda p: p + 0.05 * jnp.sin(jnp.arange(p.size, dtype=jnp.float32).reshape(p.shape)), v)
+        v = jax.tree_util.tree_map(lambda p: jnp.asarray(p + 0.05 * np.sin(np.arange(p.size, dtype=np.float32).reshape(p.shape))), v)
     return m, v, x, lam, coords
 
 
@@ -194,13 +201,13 @@ def test_coord_term_split_is_exact(micro):
     feats = unet.fourier_features(coords, 3, 5)
     inp = jnp.concatenate([x, jnp.broadcast_to(feats, x.shape[:3] + feats.shape[-1:])], -1)
     direct = unet.conv2d(inp, p["kernel"], p["bias"], True)
-    split = _apply(m, v, x, method=lambda mod, x: mod.in_conv.data_part(x)) + term
+    split = m.apply(v, x, method=lambda mod, x: mod.in_conv.data_part(x)) + term
     np.testing.assert_allclose(np.asarray(split), np.asarray(direct), atol=1e-5)
 
 
 def test_bfloat16_compute_keeps_float32_params_and_output(micro):
     m32, v, x, lam, coords = micro
-    m16 = unet.EfficientUNet(dataclasses.replace(MICRO, compute_dtype="bfloat16"), 8, 32)
+    m16 = build_unet(dataclasses.replace(MICRO, compute_dtype="bfloat16"), 8, 32)
     out16 = _apply(m16, v, x, lam, coords)
     out32 = _apply(m32, v, x, lam, coords)
     assert out16.dtype == jnp.float32

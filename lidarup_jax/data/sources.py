@@ -630,7 +630,7 @@ class TfdsSource(ScanSource):
 class CachedSource:
     """Keep the elements of another source in memory after their first load.
 
-    For small sets whose elements are expensive to make (synthetic scans take ~0.3-0.9 s
+    For small sets whose elements are expensive to make (synthetic scans take ~0.1 s
     each, a raw-scan projection ~60 ms) and cheap to hold (a 64x1024 image is 512 KiB).
     Thread-safe; the cache holds at most `max_items` elements (later ones are recomputed).
     Elements are shared, not copied: do not modify them in place (the pipeline does not).
