@@ -248,7 +248,7 @@ def run(args) -> dict:
                     raise SystemExit(f"loss became {loss} at step {step}; last good checkpoint in {ckpt.directory}")
                 losses.append(loss)
                 bar.update(1)
-                bar.set_postfix(loss=f"{loss:.4f}")
+                bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
                 if main_process and (step % tc.log_every == 0 or step == tc.total_steps):
                     rec = {k: float(v) for k, v in metrics.items()}
                     rec["step_time_s"] = float(np.median(step_times[-tc.log_every:]))

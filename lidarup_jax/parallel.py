@@ -180,13 +180,18 @@ def upsample_sharded(params, sparse_img, steps: int = 8, *, key=None, ratio=None
     Returns:
       (B, H, W, 2), equal (to float tolerance) to `upsample` on one device with the same key.
     """
-    from lidarup_jax.sampling import _dense_from_sparse, _default_key, _validate_steps, sample_inpaint
+    from lidarup_jax.sampling import _dense_from_sparse, _validate_steps, per_sample_keys, sample_inpaint
 
     steps = _validate_steps(steps)
     mesh = data_mesh(jax.local_devices()) if mesh is None else mesh
     dense, mask, single, _ = _dense_from_sparse(params, sparse_img, ratio)
     dense_s, b = shard_batch_for_inference(dense, mesh)
     mask_s, _ = shard_batch_for_inference(mask, mesh)
+    keys = per_sample_keys(key, b)
+    pad = dense_s.shape[0] - b
+    if pad:  # padding samples reuse the last key; their results are dropped
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
+    keys = jax.device_put(keys, batch_sharding(mesh))
     params_r = jax.device_put(params, replicated(mesh))
-    out = sample_inpaint(params_r, dense_s, mask_s, _default_key(key), steps=steps)[:b]
+    out = sample_inpaint(params_r, dense_s, mask_s, keys, steps=steps)[:b]
     return out[0] if single else out
