@@ -28,12 +28,13 @@ import json
 import math
 import os
 import re
-import tempfile
 import time
 from pathlib import Path
 from typing import Mapping, Optional, Union
 
 import numpy as np
+
+from lidarup_jax.fileio import atomic_write
 
 __all__ = ["NullWriter", "MetricsWriter", "JSONL_NAME"]
 
@@ -201,18 +202,7 @@ class MetricsWriter(NullWriter):
 
 
 def _write_png(path: Path, arr: np.ndarray) -> None:
-    """Atomic PNG write (temporary file, then rename)."""
     from matplotlib import image as mpimg
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            mpimg.imsave(f, arr, format="png", cmap="gray" if arr.ndim == 2 else None, vmin=0, vmax=255)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write(path, lambda f: mpimg.imsave(f, arr, format="png", cmap="gray" if arr.ndim == 2 else None, vmin=0, vmax=255))

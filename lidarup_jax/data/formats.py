@@ -51,11 +51,12 @@ from __future__ import annotations
 import io
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Callable, Mapping, Optional, Union
 
 import numpy as np
+
+from lidarup_jax.fileio import atomic_write
 
 __all__ = [
     "PointCloudFormatError",
@@ -732,31 +733,11 @@ def _ply_extras(path, extras: dict) -> dict:
     return out
 
 
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def _atomic_write(path: PathLike, payload: Callable[[io.BufferedWriter], None]) -> None:
-    target = Path(path)
-    folder = target.parent if str(target.parent) else Path(".")
-    if not folder.is_dir():
-        raise PointCloudFormatError(path, f"folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
     try:
-        with os.fdopen(fd, "wb") as f:
-            payload(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_current_umask())
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+        atomic_write(path, payload)
+    except FileNotFoundError as exc:
+        raise PointCloudFormatError(path, f"folder {Path(path).parent} does not exist") from exc
 
 
 def write_points(

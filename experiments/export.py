@@ -1,0 +1,57 @@
+"""Export a training run's EMA weights as a standalone inference checkpoint.
+
+    python -m experiments.export --workdir runs/tiny --out lidarup_jax/assets/default_model \
+        --note "trained on 3000 built-in synthetic scans for 2400 steps on 2 CPU cores"
+
+The exported directory is what `restore_params`, `lidarup upsample --checkpoint` and
+`experiments.evaluate --checkpoint` read. Provenance (the run's step, summary and the note) is
+stored in the checkpoint's metadata (`lidarup info` prints it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.export", description=__doc__.split("\n\n")[0])
+    p.add_argument("--workdir", required=True, help="training work directory (its checkpoints/ folder is read)")
+    p.add_argument("--out", required=True, help="output checkpoint directory (replaced if it exists)")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    p.add_argument("--note", default="", help="free-text provenance stored with the weights")
+    p.add_argument("--extra-json", default=None, help="a JSON file whose object is stored as metadata too")
+    args = p.parse_args(argv)
+
+    from lidarup_jax.checkpoint import CheckpointError, read_meta, restore_params, save_checkpoint
+
+    ckpt_dir = Path(args.workdir) / "checkpoints"
+    try:
+        params = restore_params(ckpt_dir, args.step)
+        step = int(read_meta(ckpt_dir, args.step)["step"])
+    except CheckpointError as exc:
+        print(f"export: error: {exc}", file=sys.stderr)
+        return 2
+    extra = {"note": args.note, "source_run": str(Path(args.workdir).name), "training_step": step}
+    summary = Path(args.workdir) / "summary.json"
+    if summary.exists():
+        extra["summary"] = json.loads(summary.read_text())
+    if args.extra_json:
+        extra.update(json.loads(Path(args.extra_json).read_text()))
+    out = Path(args.out)
+    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
+        staged = Path(tmp) / "model"
+        save_checkpoint(staged, params, step=step, extra=extra)
+        if out.exists():
+            shutil.rmtree(out)
+        shutil.move(str(staged), str(out))
+    print(f"exported step {step} of {args.workdir} ({params.config.name}) to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
