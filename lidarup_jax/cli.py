@@ -420,26 +420,26 @@ def generated_points(depth, refl, valid, std, geom: Geometry):
     return pts, std[gen].astype(np.float32)
 
 
-def _depth_mae(depth, valid, truth_img, geom: Geometry):
-    """(MAE [m], pixels) over generated rows where both the prediction and the truth have a point."""
-    from lidarup_jax.projection import denormalize
+def _masked_depth_mae(pred_img, truth_img, geom: Geometry):
+    """(depth MAE [m], pixels) under the evaluation protocol 'masked' (`lidarup_jax.metrics`):
+    generated rows whose ground truth is valid; an empty prediction there counts as 0 m."""
+    from lidarup_jax.metrics import image_errors
 
     spec = geom.dense.image_spec
-    t_depth, _, t_valid = (np.asarray(a) for a in denormalize(truth_img, spec))
-    gen_rows = (np.arange(spec.height)[:, None] % geom.ratio != 0)
-    both = gen_rows & valid & t_valid
-    n = int(both.sum())
-    return (float(np.abs(depth[both] - t_depth[both]).mean()) if n else float("nan")), n
+    mask = np.broadcast_to((np.arange(spec.height) % geom.ratio != 0)[:, None], truth_img.shape[:2])
+    m = image_errors(np.asarray(pred_img)[None], np.asarray(truth_img)[None], mask[None], spec, protocol="masked")
+    return float(m["masked/depth_mae_m"]), int(m["masked/num_pixels"])
 
 
-def _bilinear_mae(sparse, truth_img, geom: Geometry):
+def _report_maes(depth, refl, valid, sparse, truth_img, geom: Geometry):
+    """(ours, bilinear) masked depth MAE, the same numbers `experiments.evaluate` reports."""
     from lidarup_jax.baselines import interpolate_rows
-    from lidarup_jax.projection import denormalize
+    from lidarup_jax.projection import normalize
 
     spec = geom.dense.image_spec
-    img = np.asarray(interpolate_rows(sparse, geom.ratio, "bilinear", domain="metric_valid", spec=spec))[: spec.height]
-    d, _, v = (np.asarray(a) for a in denormalize(img, spec))
-    return _depth_mae(d, v, truth_img, geom)[0]
+    ours = normalize(np.where(valid, depth, 0.0), np.where(valid, refl, 0.0), spec)
+    bilinear = np.asarray(interpolate_rows(np.asarray(sparse)[None], geom.ratio, "bilinear"))[0, : spec.height]
+    return _masked_depth_mae(ours, truth_img, geom), _masked_depth_mae(bilinear, truth_img, geom)[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -754,10 +754,9 @@ def _finish(path, out: Path, fmt: str, n_in: int, prep: Prepared, samples: np.nd
     line += ")"
     mae = None
     if args.report:
-        m, n = _depth_mae(depth, valid, prep.truth, geom)
-        b = _bilinear_mae(prep.sparse, prep.truth, geom)
+        (m, n), b = _report_maes(depth, refl, valid, prep.sparse, prep.truth, geom)
         mae = (m, b)
-        line += f", depth MAE {m:.3f} m on {n:,} px (bilinear {b:.3f} m)"
+        line += f", depth MAE {m:.3f} m on {n:,} px (protocol 'masked'; bilinear {b:.3f} m)"
     return line, pts.shape[0], mae
 
 
