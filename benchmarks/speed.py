@@ -76,7 +76,7 @@ def measure_peak_gflops(dtype: str = "float32", n: int | None = None, repeats: i
     import jax.numpy as jnp
 
     on_cpu = jax.default_backend() == "cpu"
-    n = n or (2048 if on_cpu else 8192)
+    n = n or (4096 if on_cpu else 8192)
     dt = jnp.float32 if dtype == "float32" else jnp.bfloat16
     a = jax.random.normal(jax.random.key(0), (n, n), dt)
     b = jax.random.normal(jax.random.key(1), (n, n), dt)
