@@ -65,8 +65,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _override_train(config, args):
-    from lidarup_jax.config import TrainConfig
-
     changes = {}
     if args.steps is not None:
         if args.steps < 1:
@@ -83,8 +81,7 @@ def _override_train(config, args):
     ):
         if value is not None:
             changes[field_name] = value
-    train = dataclasses.replace(config.train, **changes) if changes else config.train
-    return dataclasses.replace(config, train=TrainConfig(**dataclasses.asdict(train)))
+    return dataclasses.replace(config, train=dataclasses.replace(config.train, **changes)) if changes else config
 
 
 def build_source(args, config):
@@ -105,7 +102,9 @@ def build_source(args, config):
     src = sources.TfdsSource(dataset, args.data_dir, "train", on_error=on_error)
     try:
         held_out = sources.TfdsSource(dataset, args.data_dir, "test", on_error=on_error)
-    except Exception:  # a dataset without a test split
+    except (FileNotFoundError, KeyError, ValueError):  # a dataset without a test split
+        held_out = None
+    if held_out is not None and len(held_out) == 0:
         held_out = None
     return src, f"{dataset} train split ({len(src)} scans) from {args.data_dir}", held_out
 
