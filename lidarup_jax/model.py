@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lidarup_jax.config import Config, ModelConfig
-from lidarup_jax.params import ModelParams
+from lidarup_jax.params import ModelParams, nest_flat_dict
 from lidarup_jax.projection import ray_angles
 from lidarup_jax.unet import EfficientUNet, level_channels
 
@@ -112,7 +112,7 @@ def init_weights(config: Config, key) -> dict:
                 bound = 1.0 / math.sqrt(fan_in)
             arr = (rng.random(shape, dtype=np.float32) * np.float32(2 * bound) - np.float32(bound)).astype(np.float32)
         leaves[tuple(names)] = arr
-    return _unflatten({k: jnp.asarray(v) for k, v in leaves.items()})
+    return nest_flat_dict({k: jnp.asarray(v) for k, v in leaves.items()})
 
 
 def init_params(config: Config, key) -> ModelParams:
@@ -124,16 +124,6 @@ def init_params(config: Config, key) -> ModelParams:
 
 def _names(path) -> list[str]:
     return [str(getattr(p, "key", p)) for p in path]
-
-
-def _unflatten(flat: dict) -> dict:
-    out: dict = {}
-    for names, v in flat.items():
-        d = out
-        for n in names[:-1]:
-            d = d.setdefault(n, {})
-        d[names[-1]] = v
-    return out
 
 
 # --------------------------------------------------------------------------- forward

@@ -16,7 +16,7 @@ from flax import struct
 
 from lidarup_jax.config import Config
 
-__all__ = ["ModelParams", "count_parameters"]
+__all__ = ["ModelParams", "count_parameters", "nest_flat_dict"]
 
 
 @struct.dataclass
@@ -41,3 +41,14 @@ def count_parameters(tree) -> int:
     if isinstance(tree, ModelParams):
         tree = tree.weights
     return int(sum(np.prod(np.shape(x)) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def nest_flat_dict(flat: dict) -> dict:
+    """{(name, ..., leaf_name): value} -> the nested dict layout of Flax parameters."""
+    out: dict = {}
+    for names, value in flat.items():
+        d = out
+        for n in names[:-1]:
+            d = d.setdefault(n, {})
+        d[names[-1]] = value
+    return out

@@ -593,12 +593,9 @@ def weights_from_state_dict(state_dict: Mapping[str, Any], config, path: str = "
         if not np.all(np.isfinite(a)):
             raise _err(path, f"key {key!r} has non-finite values")
         flat[ours] = _from_torch(a)
-    weights: dict = {}
-    for names, a in flat.items():
-        d = weights
-        for n in names[:-1]:
-            d = d.setdefault(n, {})
-        d[names[-1]] = a
+    from lidarup_jax.params import nest_flat_dict
+
+    weights = nest_flat_dict(flat)
     coords = np.ascontiguousarray(load("model.coords")[0].transpose(1, 2, 0))
     return weights, coords
 

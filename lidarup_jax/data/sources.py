@@ -244,7 +244,21 @@ def validate_image(image: np.ndarray, name: str, spec: Optional[ImageSpec] = Non
 # --------------------------------------------------------------------------- base class
 
 
-class ScanSource(abc.ABC):
+class _LockPickling:
+    """Pickling support for objects holding a `threading.Lock` in ``self._lock`` (grain may copy
+    sources to worker processes): the lock is dropped and a fresh one made on unpickling."""
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.pop("_lock", None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+
+class ScanSource(_LockPickling, abc.ABC):
     """Base of the random-access sources: bounds checks and the ``on_error`` policy.
 
     Subclasses implement ``__len__``, ``load(index)`` (raising on bad data) and
@@ -284,16 +298,6 @@ class ScanSource(abc.ABC):
 
     def describe(self, index: int) -> str:
         return f"{type(self).__name__}[{index}]"
-
-    # -- pickling (grain may copy sources to worker processes): drop the lock
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state.pop("_lock", None)
-        return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._lock = threading.Lock()
 
     # -- policy
     def _record_listing_skip(self, err: BadScanError) -> None:
@@ -627,7 +631,7 @@ class TfdsSource(ScanSource):
         return f"TfdsSource({self.name!r}, {self.data_dir!r}, split={self.split!r}, {len(self)} items)"
 
 
-class CachedSource:
+class CachedSource(_LockPickling):
     """Keep the elements of another source in memory after their first load.
 
     For small sets whose elements are expensive to make (synthetic scans take ~0.1 s
@@ -674,15 +678,6 @@ class CachedSource:
     def skip_stats(self):
         fn = getattr(self.source, "skip_stats", None)
         return fn() if fn is not None else SkipStats()
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state.pop("_lock", None)
-        return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._lock = threading.Lock()
 
     def __repr__(self) -> str:
         return f"CachedSource({self.source!r}, {len(self._cache)}/{len(self)} cached)"
