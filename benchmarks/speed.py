@@ -95,10 +95,17 @@ def forward_flops(params, batch: int) -> float:
     spec = params.config.image
     x = jnp.zeros((batch, spec.height, spec.width, params.config.model.data_channels), jnp.float32)
     lam = jnp.zeros((batch,), jnp.float32)
-    cost = jax.jit(denoise).lower(params, x, lam).compile().cost_analysis()
+    cost = jax.jit(denoise).lower(params, x, lam, prior=_prior_input(params, x)).compile().cost_analysis()
     if isinstance(cost, (list, tuple)):
         cost = cost[0]
     return float(cost.get("flops", float("nan")))
+
+
+def _prior_input(params, x):
+    """The prior argument of `denoise` for timing: None, or a stand-in image for residual models."""
+    import jax.numpy as jnp
+
+    return None if params.config.model.prior == "none" else jnp.zeros_like(x)
 
 
 def _peak_memory_bytes():
@@ -183,7 +190,8 @@ def run(args) -> list[dict]:
             x = jax.random.normal(jax.random.key(1), (batch, spec.height, spec.width, 2), jnp.float32)
             lam = jnp.zeros((batch,), jnp.float32)
             fwd = jax.jit(denoise)
-            t_fwd = _median_time(lambda: fwd(params, x, lam), args.repeats)
+            prior = _prior_input(params, x)
+            t_fwd = _median_time(lambda: fwd(params, x, lam, prior=prior), args.repeats)
             sparse = jnp.clip(x[:, :: params.config.eval_ratio], -1, 1)
             base = dict(env, config=args.config, dtype=dtype, batch=batch, gflop_per_forward=gflop / batch,
                         peak_gflops=peak, **compile_info)

@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--synthetic", type=int, metavar="N", help="N held-out scans of the built-in generator (seed 1000 + --seed)")
     src.add_argument("--scans-dir", metavar="DIR", help="directory of KITTI-format .bin scans (searched recursively); "
                      "SemanticKITTI .label files beside them or in ../labels are used for IoU")  # fmt: skip
+    src.add_argument("--scan-files", nargs="+", metavar="FILE", help="explicit scan files (e.g. a held-out split across directories); "
+                     "SemanticKITTI .label files beside them are used as for --scans-dir")  # fmt: skip
     src.add_argument("--dataset", metavar="NAME", help="prepared TFDS dataset (kitti360, kitti_raw, semantickitti, synlidar)")
     p.add_argument("--data-dir", default=None, help="TFDS data dir for --dataset")
     p.add_argument("--split", default="test", help="TFDS split for --dataset")
@@ -95,7 +97,7 @@ def _methods(args) -> tuple[str, ...]:
     from lidarup_jax.evaluation import METHODS
 
     if args.methods is None:
-        methods = ["nearest", "bilinear", "bicubic"]
+        methods = ["nearest", "bilinear", "bicubic", "fill"]
         if args.checkpoint:
             methods.append("ours")
         if args.r2dm_checkpoint:
@@ -135,6 +137,14 @@ def _build_source(args, spec, geometry):
         except ValueError as exc:  # e.g. truncated files (listed by name); --skip-bad leaves them out
             raise _Fail(f"--scans-dir {root}: {exc}") from exc
         return src, f"{len(src)} .bin scans under {root}"
+    if args.scan_files is not None:
+        try:
+            src = sources.BinDirectorySource.from_files(args.scan_files, geometry, on_error=on_error)
+        except FileNotFoundError as exc:
+            raise _Fail(f"--scan-files: {str(exc).split(': ', 1)[-1]}") from exc
+        except ValueError as exc:
+            raise _Fail(f"--scan-files: {exc}") from exc
+        return src, f"{len(src)} scan files: " + ", ".join(Path(f).name for f in src.files)
     if args.data_dir is None:
         raise _Fail("--dataset needs --data-dir (where the TFDS dataset was prepared)")
     try:

@@ -25,6 +25,8 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--note", default="", help="free-text provenance stored with the weights")
     p.add_argument("--extra-json", default=None, help="a JSON file whose object is stored as metadata too")
+    p.add_argument("--sampler", choices=("ancestral", "ddim"), default=None,
+                   help="reverse step stored as the exported model's default (default: the run's config)")  # fmt: skip
     args = p.parse_args(argv)
 
     from lidarup_jax.checkpoint import CheckpointError, read_meta, restore_params, save_checkpoint
@@ -36,6 +38,11 @@ def main(argv=None) -> int:
     except CheckpointError as exc:
         print(f"export: error: {exc}", file=sys.stderr)
         return 2
+    if args.sampler is not None and args.sampler != params.config.diffusion.sampler:
+        import dataclasses
+
+        diffusion = dataclasses.replace(params.config.diffusion, sampler=args.sampler)
+        params = params.replace(config=dataclasses.replace(params.config, diffusion=diffusion))
     extra = {"note": args.note, "source_run": str(Path(args.workdir).name), "training_step": step}
     summary = Path(args.workdir) / "summary.json"
     if summary.exists():

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 DATASETS = ("synthetic", "bin", "kitti360", "kitti_raw", "semantickitti", "synlidar")
+_CACHE_MAX_SCANS = 4096  # .bin directories up to this size are projected once and kept in memory (512 KiB per scan)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,7 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train a conditional diffusion model for LiDAR range-image upsampling.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--config", default="tiny", help=f"configuration name ({', '.join(CONFIG_NAMES)}) or a .json config file")
+    p.add_argument("--config", default=None,
+                   help=f"configuration name ({', '.join(CONFIG_NAMES)}) or a .json config file "
+                   "(default: tiny, or the --init-from checkpoint's own config)")  # fmt: skip
+    p.add_argument("--init-from", default=None, metavar="CKPT",
+                   help="start from these weights (an inference checkpoint, e.g. lidarup_jax/assets/default_model) "
+                   "instead of a fresh initialisation: fine-tuning")  # fmt: skip
     p.add_argument(
         "--dataset",
         default=None,
@@ -53,6 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default: the config's)")
     p.add_argument("--log-every", type=int, default=None, help="steps between log lines (default: the config's)")
     p.add_argument("--synthetic-scans", type=int, default=1024, help="size of the synthetic training pool (cached in memory)")
+    p.add_argument("--mix-synthetic", type=int, default=0, metavar="N",
+                   help="with --data-dir: add N built-in synthetic scans to the training pool")  # fmt: skip
+    p.add_argument("--repeat-real", type=int, default=1, metavar="R",
+                   help="with --data-dir: repeat each scan R times in the pool (weights a few real scans against --mix-synthetic)")  # fmt: skip
+    p.add_argument("--holdout", type=int, default=0, metavar="K",
+                   help="with --data-dir (.bin): keep the last K files (sorted by path) out of training for the final score")  # fmt: skip
     p.add_argument("--eval-scans", type=int, default=4, help="held-out scans for the final 4x score (0: skip)")
     p.add_argument("--eval-steps", type=int, default=8, help="sampling steps for the final score")
     p.add_argument("--skip-bad", action="store_true", help="skip and count unreadable scans instead of stopping")
@@ -90,6 +102,8 @@ def build_source(args, config):
 
     on_error = "skip" if args.skip_bad else "raise"
     dataset = args.dataset or ("bin" if args.data_dir else "synthetic")
+    if dataset != "bin" and (args.holdout or args.mix_synthetic or args.repeat_real != 1):
+        raise SystemExit("--holdout, --mix-synthetic and --repeat-real need --data-dir with .bin scans")
     if dataset == "synthetic":
         train = sources.CachedSource(sources.SyntheticSource(args.synthetic_scans, seed=1 + args.seed, image_spec=config.image))
         held_out = sources.SyntheticSource(max(args.eval_scans, 1), seed=1_000 + args.seed, image_spec=config.image)
@@ -98,7 +112,28 @@ def build_source(args, config):
         raise SystemExit(f"--dataset {dataset} needs --data-dir")
     if dataset == "bin":
         src = sources.BinDirectorySource(args.data_dir, config.image, on_error=on_error)
-        return src, f"{len(src)} .bin scans under {args.data_dir}", None
+        held_out = None
+        if args.holdout:
+            if not 0 < args.holdout < len(src):
+                raise SystemExit(f"--holdout {args.holdout}: need 0 < K < {len(src)} (the number of scans under {args.data_dir})")
+            n_train = len(src) - args.holdout
+            held_out = src.subset(range(n_train, len(src)))
+            src = src.subset(range(n_train))
+        description = f"{len(src)} .bin scans under {args.data_dir}"
+        if held_out is not None:
+            names = ", ".join(Path(f).name for f in held_out.files[:4]) + (" ..." if len(held_out) > 4 else "")
+            description += f" ({len(held_out)} held out: {names})"
+        train = sources.CachedSource(src) if len(src) <= _CACHE_MAX_SCANS else src
+        if args.repeat_real > 1 or args.mix_synthetic > 0:
+            parts = [(train, max(1, args.repeat_real))]
+            if args.mix_synthetic > 0:
+                synthetic = sources.SyntheticSource(args.mix_synthetic, seed=1 + args.seed, image_spec=config.image)
+                parts.append((sources.CachedSource(synthetic), 1))
+                description += f" x{max(1, args.repeat_real)} + {args.mix_synthetic} built-in synthetic scans"
+            else:
+                description += f" x{args.repeat_real}"
+            train = sources.MixedSource(parts)
+        return train, description, held_out
     src = sources.TfdsSource(dataset, args.data_dir, "train", on_error=on_error)
     try:
         held_out = sources.TfdsSource(dataset, args.data_dir, "test", on_error=on_error)
@@ -171,10 +206,24 @@ def run(args) -> dict:
     from lidarup_jax.data.pipeline import make_train_iterator
     from lidarup_jax.training import init_train_state, train_step
 
+    init_params = None
+    if args.init_from is not None:
+        from lidarup_jax.checkpoint import CheckpointError, restore_params
+
+        try:
+            init_params = restore_params(args.init_from)
+        except CheckpointError as exc:
+            raise SystemExit(f"--init-from: {exc}")
     try:
-        config = _override_train(load_config(args.config), args)
+        base_config = load_config(args.config or "tiny") if (args.config or init_params is None) else init_params.config
+        config = _override_train(base_config, args)
     except ValueError as exc:
         raise SystemExit(str(exc))
+    if init_params is not None and (init_params.config.model != config.model or init_params.config.image != config.image):
+        raise SystemExit(
+            f"--init-from {args.init_from}: its network / image geometry ({init_params.config.name!r}) differs from "
+            f"config {config.name!r}; leave --config out to fine-tune with the checkpoint's own config"
+        )
     parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
     main_process = parallel.is_main_process()
     mesh = parallel.data_mesh()
@@ -199,7 +248,9 @@ def run(args) -> dict:
         f"batch {tc.batch_size}, {tc.total_steps} steps; data: {description}; workdir {workdir}; "
         f"{mesh.devices.size} device(s) in {jax.process_count()} process(es)")
 
-    state = init_train_state(config, jax.random.key(args.seed))
+    state = init_train_state(config, jax.random.key(args.seed), params=init_params)
+    if init_params is not None:
+        log(f"initialised from {args.init_from}")
     iterator = make_train_iterator(
         source,
         batch_size=local_batch,

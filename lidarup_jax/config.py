@@ -8,7 +8,9 @@ Named configurations (``load_config(name)``):
 * ``"a"`` … ``"j"`` — the paper's Table I (R2DM config H network at 64×1024, trained with
   the listed mask families; evaluation is 4× upsampling unless stated).
 * ``"tiny"`` — a CPU-sized network of the same structure that trains at native 64-row
-  resolution on azimuth crops and runs at full 64×1024 width.
+  resolution on azimuth crops and runs at full 64×1024 width; the shipped model's recipe: a
+  residual model on the ``column_fill`` prior, v-prediction, ray drop out of the loss, DDIM
+  (docs/QUALITY.md measures each).
 * ``"r2dm"`` — R2DM's unconditional model (loss over all valid pixels), for the RePaint
   baseline.
 """
@@ -90,6 +92,10 @@ class ModelConfig:
       circular_padding: pad circularly along width (azimuth) in every conv / resampling.
       dropout: dropout rate inside residual blocks (R2DM: 0; only 0 is supported).
       compute_dtype: "float32" or "bfloat16" (params stay float32).
+      prior: "none" (the paper: the network sees only the noisy, mask-blended image) or
+        "column_fill": the network also sees `lidarup_jax.prior.column_fill` of the known
+        pixels (data_channels extra input channels) and the diffusion runs on the residual
+        image - prior (a residual model; our CPU default, see docs/QUALITY.md).
     """
 
     data_channels: int = 2
@@ -104,8 +110,11 @@ class ModelConfig:
     circular_padding: bool = True
     dropout: float = 0.0
     compute_dtype: str = "float32"
+    prior: str = "none"
 
     def __post_init__(self):
+        if self.prior not in ("none", "column_fill"):
+            raise ValueError(f"ModelConfig: unknown prior {self.prior!r}; known: none, column_fill")
         if len(self.attention_levels) != len(self.channel_multipliers):
             raise ValueError("ModelConfig: attention_levels needs one entry per channel multiplier")
         if self.coord_encoding not in ("fourier", "none"):
@@ -122,6 +131,11 @@ class ModelConfig:
     def num_levels(self) -> int:
         return len(self.channel_multipliers)
 
+    @property
+    def input_channels(self) -> int:
+        """Non-coordinate input channels of in_conv: the image, plus the prior if any."""
+        return self.data_channels * (1 if self.prior == "none" else 2)
+
 
 @dataclass(frozen=True)
 class DiffusionConfig:
@@ -135,6 +149,11 @@ class DiffusionConfig:
         broadcasting) or "per_sample" (min-SNR as intended).
       clip_x0: clamp the predicted clean image to [-1, 1] in the sampler.
       sampler: "ancestral" (the code's default) or "ddim".
+      prediction: what the network outputs: "eps" (the paper / R2DM: the noise) or "v"
+        (v = alpha * eps - sigma * x0, Salimans & Ho 2022), whose clean-image estimate stays
+        bounded at low SNR, so few-step sampling starts from a sensible x0; with "v" the loss
+        is the v error weighted by (min(SNR, gamma) + 1) / (SNR + 1) (see
+        `lidarup_jax.diffusion.loss_weight`).
     """
 
     logsnr_min: float = -15.0
@@ -143,8 +162,11 @@ class DiffusionConfig:
     weight_mode: str = "batch_mean"
     clip_x0: bool = True
     sampler: str = "ancestral"
+    prediction: str = "eps"
 
     def __post_init__(self):
+        if self.prediction not in ("eps", "v"):
+            raise ValueError(f"DiffusionConfig: unknown prediction {self.prediction!r}; known: eps, v")
         if self.weight_mode not in ("batch_mean", "per_sample"):
             raise ValueError(f"DiffusionConfig: unknown weight_mode {self.weight_mode!r}")
         if self.sampler not in ("ancestral", "ddim"):
@@ -214,6 +236,11 @@ class TrainConfig:
         `ema_start` (before that the EMA copies the weights).
       crop_width: train on random azimuth crops of this many columns (None: full width).
       checkpoint_every, log_every, keep_checkpoints: loop bookkeeping.
+      ignore_ray_drop: generated pixels whose ground truth is invalid (ray drop, no return)
+        are left out of the loss and their target becomes the prior's value (a residual of 0),
+        so a residual model learns to complete surfaces instead of sampling random drop-outs,
+        which the ``masked`` protocol scores as 0 m points; pixels the prior leaves invalid
+        (no valid known neighbour in the column, e.g. sky) stay invalid. Needs a prior.
     """
 
     batch_size: int = 8
@@ -232,6 +259,7 @@ class TrainConfig:
     checkpoint_every: int = 5_000
     log_every: int = 100
     keep_checkpoints: int = 3
+    ignore_ray_drop: bool = False
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -268,6 +296,10 @@ class Config:
                 raise ValueError(f"Config {self.name!r}: image {what} {n} must be divisible by {factor} ({levels} levels)")
         if self.train.crop_width is not None and self.train.crop_width > self.image.width:
             raise ValueError("Config: crop_width exceeds image width")
+        if self.train.ignore_ray_drop and self.model.prior == "none":
+            raise ValueError(f"Config {self.name!r}: ignore_ray_drop needs a prior (model.prior)")
+        if self.model.prior != "none" and self.masks.unconditional:
+            raise ValueError(f"Config {self.name!r}: a prior needs conditional training (mask families)")
 
 
 def _paper(name: str, families: tuple[str, ...], factors: tuple[int, ...]) -> Config:
@@ -283,7 +315,9 @@ def _tiny() -> Config:
             num_res_blocks=1,
             attention_levels=(False, False, False, True),
             num_heads=4,
+            prior="column_fill",
         ),
+        diffusion=DiffusionConfig(prediction="v", sampler="ddim"),
         train=TrainConfig(
             batch_size=8,
             learning_rate=1e-3,
@@ -295,6 +329,7 @@ def _tiny() -> Config:
             crop_width=128,
             checkpoint_every=100,
             log_every=10,
+            ignore_ray_drop=True,
         ),
     )
 

@@ -21,6 +21,9 @@ __all__ = [
     "q_sample",
     "q_sample_from",
     "min_snr_weight",
+    "loss_weight",
+    "v_target",
+    "eps_from_output",
     "predict_x0",
     "ancestral_step",
     "ddim_step",
@@ -90,14 +93,57 @@ def min_snr_weight(logsnr, gamma: float | None = 5.0):
     return jnp.minimum(1.0, gamma * jnp.exp(-logsnr))
 
 
-def predict_x0(x_t, logsnr_t, eps_hat, clip: bool = True):
-    """x0_hat = (x_t - sigma_t * eps_hat) / alpha_t, optionally clamped to [-1, 1]."""
+def loss_weight(logsnr, gamma: float | None, prediction: str = "eps"):
+    """Per-sample weight of the squared error of the network output.
+
+    * ``"eps"``: `min_snr_weight`, min(SNR, gamma) / SNR — in clean-image terms a weight of
+      min(SNR, gamma), which vanishes at low SNR.
+    * ``"v"``: (min(SNR, gamma) + 1) / (SNR + 1), i.e. 1 for SNR <= gamma and
+      (gamma + 1) sigmoid(-lambda) above — in clean-image terms min(SNR, gamma) + 1, so the
+      low-SNR clean-image estimate (the first sampling step) is trained too.
+    `gamma=None`: ones (the unweighted objective of that parameterisation).
+    """
+    if prediction == "eps":
+        return min_snr_weight(logsnr, gamma)
+    if prediction != "v":
+        raise ValueError(f"unknown prediction {prediction!r}")
+    logsnr = jnp.asarray(logsnr, jnp.float32)
+    if gamma is None:
+        return jnp.ones_like(logsnr)
+    return jnp.where(logsnr <= np.log(gamma), 1.0, (gamma + 1.0) * jax.nn.sigmoid(-logsnr))
+
+
+def v_target(x0, noise, logsnr):
+    """v = alpha * eps - sigma * x0, the target of a v-prediction network (like x0)."""
+    alpha, sigma = alpha_sigma(logsnr)
+    return expand_to(alpha, x0) * noise - expand_to(sigma, x0) * x0
+
+
+def eps_from_output(output, x_t, logsnr, prediction: str = "eps"):
+    """The noise estimate from the network output: itself for "eps", sigma x_t + alpha v for "v"."""
+    if prediction == "eps":
+        return output
+    if prediction != "v":
+        raise ValueError(f"unknown prediction {prediction!r}")
+    alpha, sigma = alpha_sigma(logsnr)
+    return expand_to(sigma, x_t) * x_t + expand_to(alpha, x_t) * output
+
+
+def predict_x0(x_t, logsnr_t, eps_hat, clip=True):
+    """x0_hat = (x_t - sigma_t * eps_hat) / alpha_t, optionally clamped.
+
+    ``clip``: True clamps to [-1, 1]; a pair (lo, hi) of arrays broadcastable to x_t clamps to
+    that range (a residual model clamps prior + x0 to [-1, 1], i.e. x0 to [-1 - prior, 1 - prior]);
+    False leaves x0 unclamped.
+    """
     alpha_t, sigma_t = alpha_sigma(logsnr_t)
     x0 = (x_t - expand_to(sigma_t, x_t) * eps_hat) / expand_to(alpha_t, x_t)
+    if isinstance(clip, tuple):
+        return jnp.clip(x0, clip[0], clip[1])
     return jnp.clip(x0, -1.0, 1.0) if clip else x0
 
 
-def ancestral_step(x_t, eps_hat, logsnr_t, logsnr_s, noise, clip: bool = True):
+def ancestral_step(x_t, eps_hat, logsnr_t, logsnr_s, noise, clip=True):
     """One ancestral step of p(x_s | x_t), s < t (lambda_s > lambda_t).
 
     c = -expm1(lambda_t - lambda_s); mean = alpha_s (x_t (1 - c) / alpha_t + c x0_hat);
@@ -119,7 +165,7 @@ def ancestral_step(x_t, eps_hat, logsnr_t, logsnr_s, noise, clip: bool = True):
     return mean + std * noise
 
 
-def ddim_step(x_t, eps_hat, logsnr_t, logsnr_s, noise=None, clip: bool = True):
+def ddim_step(x_t, eps_hat, logsnr_t, logsnr_s, noise=None, clip=True):
     """Deterministic DDIM step: x_s = alpha_s x0_hat + sigma_s eps', eps' recomputed from the
     (clamped) x0_hat. `noise` is ignored (kept so both steps share one signature)."""
     del noise

@@ -14,6 +14,9 @@ Methods (`METHODS`):
 
 * ``nearest`` / ``bilinear`` / ``bicubic`` — `baselines.interpolate_rows` (default domain
   ``"normalized"``, configurable), the paper's group I.
+* ``fill`` — validity-aware linear interpolation, `lidarup_jax.prior.column_fill` (the prior
+  our residual model refines): not in the paper, reported so that the model's gain over its
+  own starting point is visible.
 * ``ours`` — the conditional model, `sampling.sample_inpaint` at each of ``settings.steps``
   (one entry ``"ours@N"`` per step count; N network evaluations).
 * ``r2dm`` — an unconditional model with RePaint (`sampling.sample_repaint`; 32 steps × 10
@@ -108,7 +111,8 @@ __all__ = [
     "to_jsonable",
 ]
 
-METHODS = ("nearest", "bilinear", "bicubic", "ours", "r2dm")
+METHODS = ("nearest", "bilinear", "bicubic", "fill", "ours", "r2dm")
+INTERPOLATION_METHODS = baselines.METHODS + ("fill",)
 SAMPLED_METHODS = ("ours", "r2dm")
 SYNTHETIC_SEED_OFFSET = 1000  # --synthetic uses SyntheticSource(seed=1000 + seed); training uses 1 + seed
 _METHOD_TAGS = {"ours": 1, "r2dm": 2}
@@ -323,6 +327,15 @@ def repaint_nfe(steps: int = 32, resamples: int = 10, jump: int = 1) -> int:
 
 @functools.partial(jax.jit, static_argnames=("ratio", "method", "domain", "spec"))
 def _interpolate(sparse, *, ratio, method, domain, spec):
+    if method == "fill":
+        from lidarup_jax.prior import column_fill
+
+        sparse = jnp.asarray(sparse, jnp.float32)
+        lead, (h, w, c) = sparse.shape[:-3], sparse.shape[-3:]
+        flat = sparse.reshape((-1, h, w, c))
+        dense = jnp.zeros((flat.shape[0], h * ratio, w, c), jnp.float32).at[:, ::ratio].set(flat)
+        mask = jnp.broadcast_to(jnp.asarray(generated_mask(h * ratio, w, ratio), jnp.float32)[None], dense.shape[:3])
+        return column_fill(dense, mask, spec).reshape(lead + (h * ratio, w, c))
     return baselines.interpolate_rows(sparse, ratio, method, domain=domain, spec=spec)
 
 
@@ -335,8 +348,9 @@ def entry_names(settings: EvalSettings) -> list[tuple[str, dict]]:
     """(entry name, info) in table order, e.g. ("ours@8", {"method": "ours", "steps": 8, ...})."""
     out = []
     for m in settings.methods:
-        if m in baselines.METHODS:
-            out.append((m, {"method": m, "group": "interpolation", "nfe": 0, "domain": settings.interpolation_domain}))
+        if m in INTERPOLATION_METHODS:
+            domain = "normalized, validity-aware" if m == "fill" else settings.interpolation_domain
+            out.append((m, {"method": m, "group": "interpolation", "nfe": 0, "domain": domain}))
         elif m == "ours":
             for n in settings.steps:
                 out.append((f"ours@{n}", {"method": "ours", "group": "diffusion", "steps": n, "nfe": n}))
@@ -722,7 +736,7 @@ def evaluate(
             stds: dict[str, np.ndarray] = {}
             drops: dict[str, np.ndarray] = {}
             for m in settings.methods:
-                if m in baselines.METHODS:
+                if m in INTERPOLATION_METHODS:
                     t0 = time.perf_counter()
                     out = _interpolate(jnp.asarray(sparse), ratio=settings.ratio, method=m, domain=settings.interpolation_domain, spec=spec)
                     preds[m] = np.asarray(out)
@@ -891,8 +905,8 @@ _PROTOCOL_TEXT = {
 
 
 def _method_label(name: str, info: Mapping) -> str:
-    if info.get("method") in baselines.METHODS:
-        return {"nearest": "Nearest-neighbor", "bilinear": "Bilinear", "bicubic": "Bicubic"}[info["method"]]
+    if info.get("method") in INTERPOLATION_METHODS:
+        return {"nearest": "Nearest-neighbor", "bilinear": "Bilinear", "bicubic": "Bicubic", "fill": "Validity-aware linear"}[info["method"]]
     if info.get("method") == "r2dm":
         return "R2DM (RePaint)"
     label = "Ours"

@@ -64,7 +64,7 @@ def weight_shapes(config: Config) -> dict:
 def _weight_shapes(model_cfg: ModelConfig, height: int, width: int):
     unet = build_unet(model_cfg, height, width)
     s = 2 ** (model_cfg.num_levels - 1)
-    x = jax.ShapeDtypeStruct((1, s, s, model_cfg.data_channels), jnp.float32)
+    x = jax.ShapeDtypeStruct((1, s, s, model_cfg.input_channels), jnp.float32)
     t = jax.ShapeDtypeStruct((1,), jnp.float32)
     c = jax.ShapeDtypeStruct((s, s, 2), jnp.float32)
     shapes = jax.eval_shape(unet.init, jax.ShapeDtypeStruct((2,), jnp.uint32), x, t, c)
@@ -158,6 +158,21 @@ def _check_inputs(params: ModelParams, x, log_snr):
     return x.astype(jnp.float32), log_snr
 
 
+def _with_prior(params: ModelParams, x, prior):
+    """x ++ prior along channels for a residual model; x unchanged for a plain one."""
+    name = params.config.model.prior
+    if name == "none":
+        if prior is not None:
+            raise ValueError("denoise: prior= given but the model's config has prior='none'")
+        return x
+    if prior is None:
+        raise ValueError(f"denoise: the model was trained with prior={name!r}; pass prior= (see lidarup_jax.prior)")
+    prior = jnp.asarray(prior, jnp.float32)
+    if prior.shape != x.shape:
+        raise ValueError(f"denoise: prior must have x's shape {tuple(x.shape)}, got {tuple(prior.shape)}")
+    return jnp.concatenate([x, prior], axis=-1)
+
+
 def precompute_coord_term(params: ModelParams, coords: Optional[jax.Array] = None) -> jax.Array:
     """in_conv's coordinate-feature contribution plus bias, to reuse across network calls.
 
@@ -176,7 +191,9 @@ def precompute_coord_term(params: ModelParams, coords: Optional[jax.Array] = Non
     return unet.apply({"params": params.weights}, coords, method=EfficientUNet.coord_term)
 
 
-def denoise_cached(params: ModelParams, coord_term: jax.Array, x: jax.Array, log_snr: jax.Array) -> jax.Array:
+def denoise_cached(
+    params: ModelParams, coord_term: jax.Array, x: jax.Array, log_snr: jax.Array, *, prior: Optional[jax.Array] = None
+) -> jax.Array:
     """`denoise` with the coordinate term from `precompute_coord_term` (same H, W as x)."""
     x, log_snr = _check_inputs(params, x, log_snr)
     _, h, w, _ = x.shape
@@ -188,12 +205,21 @@ def denoise_cached(params: ModelParams, coord_term: jax.Array, x: jax.Array, log
             f"denoise_cached: coord_term must be (1, {h}, {w}, {c0}) from precompute_coord_term, "
             f"got {tuple(coord_term.shape)}"
         )
+    x = _with_prior(params, x, prior)
     unet = _unet(params.config)
     return unet.apply({"params": params.weights}, x, log_snr, coord_term, method=EfficientUNet.forward_with_coord_term)
 
 
-def denoise(params: ModelParams, x: jax.Array, log_snr: jax.Array, *, coords: Optional[jax.Array] = None) -> jax.Array:
-    """Predict the noise eps of a noisy image.
+def denoise(
+    params: ModelParams,
+    x: jax.Array,
+    log_snr: jax.Array,
+    *,
+    coords: Optional[jax.Array] = None,
+    prior: Optional[jax.Array] = None,
+) -> jax.Array:
+    """The network output for a noisy image: the noise eps, or v for ``prediction="v"``
+    (`lidarup_jax.diffusion.eps_from_output` turns either into a noise estimate).
 
     Args:
       params: `ModelParams` (weights, ray-angle table, static config).
@@ -201,12 +227,15 @@ def denoise(params: ModelParams, x: jax.Array, log_snr: jax.Array, *, coords: Op
       log_snr: (B,) log-SNR lambda of each sample (a scalar is broadcast).
       coords: optional (H, W, 2) ray angles in radians for x (e.g. an azimuth crop of
         ``params.coords``); default ``params.coords``, which then must match x's H, W.
+      prior: (B, H, W, C) prior image (`lidarup_jax.prior.compute_prior`), required exactly
+        when ``config.model.prior != "none"``; x is then the noisy *residual* image - prior.
     Returns:
-      eps: (B, H, W, C) float32.
+      (B, H, W, C) float32 eps (or v).
     Raises:
       ValueError: wrong rank, channel count, size or log_snr shape.
     """
     x, log_snr = _check_inputs(params, x, log_snr)
     coords = _check_coords(params, coords, x.shape[1], x.shape[2])
+    x = _with_prior(params, x, prior)
     unet = _unet(params.config)
     return unet.apply({"params": params.weights}, x, log_snr, coords)

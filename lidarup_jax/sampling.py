@@ -3,7 +3,10 @@
 Each sampler is one `lax.scan` over the reverse steps inside one `jax.jit`, traced once per
 (shapes, steps, config). Known pixels are blended back after every step
 (x <- m * x + (1 - m) * x_known, done with `jnp.where` so they stay bit-exact), so the result's
-known pixels equal the input exactly.
+known pixels equal the input exactly. For a residual model (``config.model.prior``) the chain runs
+on image − prior (0 on the known pixels), the network also sees the prior, x̂₀ is clamped so that
+prior + x̂₀ stays in [−1, 1], and the result is prior + x. The network output is converted to a
+noise estimate by `diffusion.eps_from_output` (ε- or v-prediction).
 
 Shapes: images are NHWC (B, H, W, C) float32 in the normalised range [-1, 1]
 (see `lidarup_jax.projection.normalize`); masks are (B, H, W) with 1 = generate.
@@ -20,6 +23,7 @@ import numpy as np
 from lidarup_jax import diffusion
 from lidarup_jax.model import denoise_cached, precompute_coord_term
 from lidarup_jax.params import ModelParams
+from lidarup_jax.prior import compute_prior
 
 __all__ = [
     "DEFAULT_KEY_SEED",
@@ -124,17 +128,26 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int):
     logsnr = diffusion.logsnr_schedule(diffusion.time_grid(steps), cfg)  # (steps + 1,)
     generate = mask[..., None] > 0.5  # (B, H, W, 1)
     shape = x_known.shape[1:]
-    x = jnp.where(generate, _noise(keys, 0, shape), x_known)
     batch = x_known.shape[0]
+    prior = compute_prior(params.config.model.prior, x_known, mask, params.config.image)
+    if prior is None:
+        target_known, clip = x_known, cfg.clip_x0
+    else:  # residual model: the chain runs on image - prior, which is 0 on known pixels
+        target_known = jnp.zeros_like(x_known)
+        clip = (-1.0 - prior, 1.0 - prior) if cfg.clip_x0 else False
+    x = jnp.where(generate, _noise(keys, 0, shape), target_known)
     coord_term = precompute_coord_term(params)  # loop-invariant: computed once, outside the scan
 
     def body(x, inputs):
         logsnr_t, logsnr_s, counter = inputs
-        eps = denoise_cached(params, coord_term, x, jnp.full((batch,), logsnr_t))
-        x = step_fn(x, eps, logsnr_t, logsnr_s, _noise(keys, counter, shape), cfg.clip_x0)
-        return jnp.where(generate, x, x_known), None
+        out = denoise_cached(params, coord_term, x, jnp.full((batch,), logsnr_t), prior=prior)
+        eps = diffusion.eps_from_output(out, x, logsnr_t, cfg.prediction)
+        x = step_fn(x, eps, logsnr_t, logsnr_s, _noise(keys, counter, shape), clip)
+        return jnp.where(generate, x, target_known), None
 
     x, _ = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jnp.arange(1, steps + 1)))
+    if prior is not None:
+        x = jnp.where(generate, jnp.clip(prior + x, -1.0, 1.0), x_known)
     return x
 
 
@@ -262,7 +275,8 @@ def sample_repaint(params: ModelParams, x_known, mask, keys, *, steps: int, resa
     coord_term = precompute_coord_term(params)
 
     def down(x, lam_t, lam_s, counter):
-        eps = denoise_cached(params, coord_term, x, jnp.full((batch,), lam_t))
+        out = denoise_cached(params, coord_term, x, jnp.full((batch,), lam_t))
+        eps = diffusion.eps_from_output(out, x, lam_t, cfg.prediction)
         x_unknown = diffusion.ancestral_step(x, eps, lam_t, lam_s, _noise(keys, 2 * counter, shape), cfg.clip_x0)
         x_known_s = diffusion.q_sample(x_known, lam_s, _noise(keys, 2 * counter + 1, shape))
         return jnp.where(generate, x_unknown, x_known_s)

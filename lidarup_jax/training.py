@@ -22,13 +22,15 @@ from lidarup_jax.config import Config, TrainConfig
 from lidarup_jax.masks import sample_masks
 from lidarup_jax.model import denoise, init_params
 from lidarup_jax.params import ModelParams
+from lidarup_jax.prior import compute_prior
+from lidarup_jax.projection import validity_threshold
 
 __all__ = [
     "TrainState",
     "learning_rate_schedule",
     "make_optimizer",
     "init_train_state",
-    "masked_eps_loss",
+    "masked_loss",
     "random_azimuth_crop",
     "loss_and_metrics",
     "train_step",
@@ -106,20 +108,21 @@ def init_train_state(config: Config, key, params: ModelParams | None = None) -> 
     )
 
 
-def masked_eps_loss(eps_hat, noise, loss_mask, logsnr, cfg: Config):
-    """Min-SNR-weighted epsilon loss over the masked pixels.
+def masked_loss(output, target, loss_mask, logsnr, cfg: Config):
+    """Weighted squared error of the network output over the masked pixels.
 
     Args:
-      eps_hat, noise: (B, H, W, C) network output and target noise.
+      output, target: (B, H, W, C) network output and its target (the noise for
+        ``cfg.diffusion.prediction == "eps"``, `diffusion.v_target` for "v").
       loss_mask: (B, H, W) float, 1 on pixels that count.
       logsnr: (B,) log-SNR of each sample.
     Returns:
       (loss (), per_sample_loss (B,)). With ``weight_mode="batch_mean"`` (the authors' code)
       loss = mean_b(loss_b) * mean_b(w_b); with "per_sample", mean_b(w_b * loss_b).
     """
-    sq = jnp.sum(jnp.square(eps_hat.astype(jnp.float32) - noise), axis=-1)  # (B, H, W)
+    sq = jnp.sum(jnp.square(output.astype(jnp.float32) - target), axis=-1)  # (B, H, W)
     per_sample = jnp.sum(sq * loss_mask, axis=(1, 2)) / (jnp.sum(loss_mask, axis=(1, 2)) + LOSS_EPS)
-    weight = diffusion.min_snr_weight(logsnr, cfg.diffusion.min_snr_gamma)
+    weight = diffusion.loss_weight(logsnr, cfg.diffusion.min_snr_gamma, cfg.diffusion.prediction)
     if cfg.diffusion.weight_mode == "batch_mean":
         loss = jnp.mean(per_sample) * jnp.mean(weight)
     else:
@@ -159,16 +162,26 @@ def loss_and_metrics(weights, state: TrainState, images, key):
     t = jax.random.uniform(k_t, (batch,))
     logsnr = diffusion.logsnr_schedule(t, cfg.diffusion)
     noise = jax.random.normal(k_noise, images.shape, jnp.float32)
-    x_t = diffusion.q_sample(images, logsnr, noise)
+    prior = None
+    x0 = images
     if cfg.masks.unconditional:
         loss_mask = (images[..., 0] > -1.0).astype(jnp.float32)
+        x_t = diffusion.q_sample(x0, logsnr, noise)
     else:
         mask = sample_masks(k_mask, cfg.masks, batch, height, width)
-        x_t = jnp.where(mask[..., None] > 0.5, x_t, images)
+        prior = compute_prior(cfg.model.prior, images, mask, cfg.image)
+        # a residual model diffuses x0 = image - prior, which is 0 on the known pixels
+        x0 = images if prior is None else images - prior
         loss_mask = mask
+        if cfg.train.ignore_ray_drop:  # surfaces only: no target, no loss where the truth has no return
+            valid = images[..., 0] > validity_threshold(cfg.image)
+            x0 = jnp.where(valid[..., None], x0, 0.0)
+            loss_mask = mask * valid.astype(mask.dtype)
+        x_t = jnp.where(mask[..., None] > 0.5, diffusion.q_sample(x0, logsnr, noise), x0)
     params = ModelParams(weights=weights, coords=state.coords, config=cfg)
-    eps_hat = denoise(params, x_t, logsnr, coords=coords)
-    loss, _ = masked_eps_loss(eps_hat, noise, loss_mask, logsnr, cfg)
+    output = denoise(params, x_t, logsnr, coords=coords, prior=prior)
+    target = noise if cfg.diffusion.prediction == "eps" else diffusion.v_target(x0, noise, logsnr)
+    loss, _ = masked_loss(output, target, loss_mask, logsnr, cfg)
     return loss, {"loss": loss, "masked_fraction": jnp.mean(loss_mask)}
 
 

@@ -478,8 +478,8 @@ class EfficientUNet(nn.Module):
         temb_ch = 4 * cfg.base_channels
         self.time_mlp_in = Dense(temb_ch)
         self.time_mlp_out = Dense(temb_ch)
-        cin = cfg.data_channels + self.num_coord_channels
-        self.in_conv = InConv(ch[0], cin, cfg.data_channels, cfg.circular_padding, dt)
+        cin = cfg.input_channels + self.num_coord_channels
+        self.in_conv = InConv(ch[0], cin, cfg.input_channels, cfg.circular_padding, dt)
         self.down = [
             Block(ch[k + 1], cfg, down=k > 0, attention=cfg.attention_levels[k])
             for k in range(levels)

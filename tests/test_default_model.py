@@ -1,27 +1,48 @@
-"""The model shipped in the package restores and upsamples a real KITTI scan out of the box."""
+"""The model shipped in the package restores, upsamples a real KITTI scan out of the box, and
+beats bilinear interpolation by a wide margin on the real scans it did not train on."""
 
 import jax
 import numpy as np
 
 from helpers import FIXTURES
-from lidarup_jax import sampling
+from lidarup_jax import baselines, metrics, sampling
 from lidarup_jax.checkpoint import read_meta, restore_params
 from lidarup_jax.cli import default_checkpoint_path
 from lidarup_jax.data.formats import read_kitti_bin
+from lidarup_jax.evaluation import generated_mask, sample_ours
 from lidarup_jax.projection import scan_to_image
+
+# Never used for training (docs/QUALITY.md): KITTI 00 frame 15 and SemanticKITTI 000720.
+HELD_OUT = (FIXTURES / "lidar" / "kitti_hdl64e" / "odometry00_000015.bin", FIXTURES / "lidar" / "semantickitti_hdl64e" / "000720.bin")
 
 
 def test_shipped_model_upsamples_a_real_scan():
     path = default_checkpoint_path()
     params = restore_params(path)
-    assert params.config.name == "tiny" and (params.config.image.height, params.config.image.width) == (64, 1024)
-    assert "synthetic" in read_meta(path)["extra"]["note"]
-    truth = scan_to_image(read_kitti_bin(FIXTURES / "lidar" / "kitti_hdl64e" / "odometry00_000015.bin"), params.config.image)
+    cfg = params.config
+    assert cfg.name == "tiny" and (cfg.image.height, cfg.image.width) == (64, 1024)
+    assert (cfg.model.prior, cfg.diffusion.prediction, cfg.diffusion.sampler) == ("column_fill", "v", "ddim")
+    note = read_meta(path)["extra"]["note"]
+    assert "synthetic" in note and "odometry 00 frames 0-2" in note and "held out" in note
+    truth = scan_to_image(read_kitti_bin(HELD_OUT[0]), cfg.image)
     out = np.asarray(sampling.upsample(params, truth[::4], steps=4, key=jax.random.key(0)))
     np.testing.assert_array_equal(out[::4], truth[::4])
-    assert np.all(np.isfinite(out)) and np.abs(out).max() <= 1.01  # x0 is clamped; the last step adds sigma(15) ~ 5e-4 noise
-    # generated rows resemble the scan: most generated pixels are valid where the truth is valid
+    assert np.all(np.isfinite(out)) and np.abs(out).max() <= 1.0
     gen = np.arange(64) % 4 != 0
     valid_truth = truth[gen, :, 0] > -1
     valid_out = out[gen, :, 0] > -0.99
-    assert (valid_out & valid_truth).sum() > 0.7 * valid_truth.sum()
+    assert (valid_out & valid_truth).sum() > 0.9 * valid_truth.sum()
+
+
+def test_shipped_model_beats_bilinear_on_held_out_real_scans():
+    """The issue's bar: depth MAE on generated rows <= 0.5x bilinear's at 4x and 8 steps
+    (measured 1.132 m vs 2.474 m = 0.46x with experiments.evaluate's keys); a small margin
+    is left for float differences between jax versions."""
+    params = restore_params(default_checkpoint_path())
+    spec = params.config.image
+    gt = np.stack([scan_to_image(read_kitti_bin(p), spec) for p in HELD_OUT])
+    ours = sample_ours(params, gt, np.arange(len(HELD_OUT)), 8, ratio=4, seed=0)[:, 0]
+    bil = np.asarray(baselines.interpolate_rows(gt[:, ::4], 4, "bilinear"))
+    mask = np.broadcast_to(generated_mask(64, 1024, 4)[None], gt.shape[:3]).astype(np.float32)
+    mae = {name: float(metrics.image_errors(pred, gt, mask, spec, protocol="masked")["masked/depth_mae_m"]) for name, pred in (("ours", ours), ("bilinear", bil))}
+    assert mae["ours"] <= 0.52 * mae["bilinear"], mae

@@ -101,3 +101,27 @@ def test_time_grid():
     np.testing.assert_allclose(diffusion.time_grid(4), [1.0, 0.75, 0.5, 0.25, 0.0])
     with pytest.raises(ValueError):
         diffusion.time_grid(0)
+
+
+def test_v_prediction_round_trip_and_weight():
+    rng = np.random.default_rng(0)
+    x0 = jnp.asarray(rng.uniform(-1, 1, (4, 4, 8, 2)), jnp.float32)
+    eps = jnp.asarray(rng.standard_normal((4, 4, 8, 2)), jnp.float32)
+    lam = jnp.array([-15.0, -2.0, 3.0, 15.0])
+    x_t = diffusion.q_sample(x0, lam, eps)
+    v = diffusion.v_target(x0, eps, lam)
+    eps_back = diffusion.eps_from_output(v, x_t, lam, "v")
+    np.testing.assert_allclose(np.asarray(eps_back), np.asarray(eps), atol=2e-4)
+    # the clean image recovered from a perfect v stays accurate even at lambda = -15
+    x0_back = diffusion.predict_x0(x_t, lam, eps_back, clip=False)
+    np.testing.assert_allclose(np.asarray(x0_back), np.asarray(x0), atol=2e-3)
+    assert diffusion.eps_from_output(v, x_t, lam, "eps") is v
+    g = 5.0
+    lams = jnp.linspace(-15, 15, 61)
+    w = np.asarray(diffusion.loss_weight(lams, g, "v"))
+    snr = np.exp(np.asarray(lams, np.float64))
+    np.testing.assert_allclose(w, (np.minimum(snr, g) + 1) / (snr + 1), rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(diffusion.loss_weight(lams, None, "v")), 1.0)
+    np.testing.assert_array_equal(np.asarray(diffusion.loss_weight(lams, g, "eps")), np.asarray(diffusion.min_snr_weight(lams, g)))
+    with pytest.raises(ValueError, match="unknown prediction"):
+        diffusion.loss_weight(lams, g, "x0")

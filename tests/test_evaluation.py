@@ -257,3 +257,30 @@ def test_settings_reject_bad_values():
         evaluation.EvalSettings(filter_std=0.1)
     with pytest.raises(ValueError, match="needs a conditional checkpoint"):
         evaluation.evaluate([{"image": np.zeros((16, 64, 2), np.float32)}], evaluation.EvalSettings(methods=("ours",)), spec=SMALL)
+
+
+def test_validity_aware_fill_baseline_on_real_scans():
+    from lidarup_jax.prior import column_fill
+
+    src = BinDirectorySource(KITTI, ImageSpec())  # full 64x1024 HDL-64E images
+    settings = evaluation.EvalSettings(methods=("bilinear", "fill"), point_metrics=False, example_scans=1, max_scans=2)
+    out = evaluation.evaluate(src, settings, spec=ImageSpec(), progress=False, log=lambda m: None)
+    res = out.results["methods"]
+    assert res["fill"]["info"]["group"] == "interpolation"
+    gt = out.examples[0]["gt"][None]
+    mask = np.broadcast_to(evaluation.generated_mask(64, 1024, 4)[None], (1, 64, 1024)).astype(np.float32)
+    np.testing.assert_allclose(out.examples[0]["preds"]["fill"], np.asarray(column_fill(gt, mask, ImageSpec()))[0], rtol=0, atol=1e-6)
+    # on real scans, not blending ray drops in is a large gain over plain bilinear (masked protocol)
+    assert res["fill"]["masked"]["depth_mae_m"] < 0.5 * res["bilinear"]["masked"]["depth_mae_m"]
+    assert "| Validity-aware linear |" in evaluation.results_to_markdown(out.results)
+
+
+def test_cli_scan_files_across_directories(tmp_path):
+    files = [str(KITTI / "odometry00_000015.bin"), str(SEMANTIC / "000720.bin")]
+    argv = ["--scan-files", *files, "--methods", "nearest", "fill", "--no-point-metrics", "--no-figures", "--out", str(tmp_path), "--quiet"]
+    assert cli.main(argv) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["methods"]["fill"]["masked"]["num_scans"] == 2
+    assert "odometry00_000015.bin, 000720.bin" in (tmp_path / "results.md").read_text()
+    with pytest.raises(SystemExit, match="--scan-files: .*nope.bin is not a file"):
+        cli.main(["--scan-files", str(tmp_path / "nope.bin"), "--out", str(tmp_path / "o"), "--quiet"])

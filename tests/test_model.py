@@ -19,6 +19,8 @@ from lidarup_jax.model import (
 from lidarup_jax.params import ModelParams, count_parameters
 from lidarup_jax.projection import ray_angles
 
+from helpers import micro_config
+
 SMALL = Config(
     name="small",
     image=ImageSpec(height=16, width=64),
@@ -78,7 +80,9 @@ def test_tiny_config_inits():
     params = init_params(cfg, jax.random.key(1))
     assert count_parameters(params) > 0
     assert params.config == cfg
-    assert params.weights["in_conv"]["kernel"].shape == (3, 3, 34, 16)
+    # the image (2) + the column-fill prior (2) + 32 Fourier coordinate features
+    assert cfg.model.prior == "column_fill"
+    assert params.weights["in_conv"]["kernel"].shape == (3, 3, 36, 16)
 
 
 def test_init_rules(small):
@@ -191,3 +195,27 @@ def test_bad_inputs_raise(small):
         denoise_cached(small, jnp.zeros((1, 8, 8, 8)), x, lam)
     with pytest.raises(ValueError, match="Config"):
         init_params(SMALL.model, jax.random.key(0))
+
+
+def test_residual_model_takes_the_prior_as_extra_input_channels():
+    import dataclasses
+
+    from lidarup_jax.model import denoise
+
+    cfg = micro_config("c")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, prior="column_fill"))
+    params = init_params(cfg, jax.random.key(0))
+    params = params.replace(weights=jax.tree_util.tree_map(lambda w: w + 0.01, params.weights))
+    kernel = params.weights["in_conv"]["kernel"]
+    plain = init_params(micro_config("c"), jax.random.key(0)).weights["in_conv"]["kernel"]
+    assert kernel.shape[2] == plain.shape[2] + 2  # image (2) + prior (2) + coordinate features
+    x = jnp.zeros((1, 16, 64, 2))
+    a = denoise(params, x, 0.0, prior=jnp.zeros_like(x))
+    b = denoise(params, x, 0.0, prior=jnp.full_like(x, 0.5))
+    assert a.shape == (1, 16, 64, 2) and not np.allclose(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="pass prior="):
+        denoise(params, x, 0.0)
+    with pytest.raises(ValueError, match="prior must have"):
+        denoise(params, x, 0.0, prior=jnp.zeros((1, 16, 64, 1)))
+    with pytest.raises(ValueError, match="prior='none'"):
+        denoise(init_params(micro_config("c"), jax.random.key(0)), x, 0.0, prior=x)

@@ -141,3 +141,58 @@ def test_samples_and_uncertainty_filter(micro_params):
     dropped = np.asarray(dropped)
     assert 0 < dropped.mean() < 1 and not dropped[:, ::4].any()
     assert np.all(np.asarray(filtered)[dropped] == -1.0)
+
+
+@pytest.fixture(scope="module")
+def residual_params():
+    import dataclasses
+
+    cfg = micro_config("c")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, prior="column_fill"))
+    params = init_params(cfg, jax.random.key(1))
+    return params.replace(weights=jax.tree_util.tree_map(lambda w: w + 0.01 * jnp.sin(jnp.arange(w.size).reshape(w.shape)), params.weights))
+
+
+def test_residual_model_keeps_known_rows_stays_in_range_and_is_batch_independent(residual_params):
+    sparse = _sparse(2)
+    sparse[:, :, 5:] = np.clip(sparse[:, :, 5:], -0.9, 0.9)
+    out = np.asarray(sampling.upsample(residual_params, sparse, steps=4))
+    np.testing.assert_array_equal(out[:, ::4], sparse)
+    assert np.all(np.isfinite(out)) and np.abs(out).max() <= 1.0
+    again = np.asarray(sampling.upsample(residual_params, sparse, steps=4))
+    np.testing.assert_array_equal(out, again)
+    one = np.asarray(sampling.upsample(residual_params, sparse[1:], steps=4, key=jax.random.fold_in(jax.random.key(0), 1)[None]))
+    np.testing.assert_allclose(one[0], out[1], atol=1e-5)
+
+
+@pytest.mark.parametrize("prediction", ["eps", "v"])
+@pytest.mark.parametrize("prior", ["none", "column_fill"])
+def test_a_perfect_denoiser_reconstructs_the_target(monkeypatch, prediction, prior):
+    """With a denoiser that knows the clean image (a point-mass data distribution), the
+    8-step sampler must return it: checks the loop, the parameterisation and the residual."""
+    import dataclasses
+
+    from lidarup_jax import diffusion
+    from lidarup_jax.config import DiffusionConfig
+    from lidarup_jax.prior import column_fill
+
+    cfg = micro_config("c")
+    cfg = dataclasses.replace(
+        cfg, name=f"oracle-{prediction}-{prior}", model=dataclasses.replace(cfg.model, prior=prior),
+        diffusion=DiffusionConfig(prediction=prediction),
+    )
+    params = init_params(cfg, jax.random.key(0))
+    rng = np.random.default_rng(5)
+    gt = rng.uniform(-0.8, 0.8, (2, 16, 64, 2)).astype(np.float32)
+    mask = np.broadcast_to((np.arange(16) % 4 != 0)[None, :, None], (2, 16, 64)).astype(np.float32)
+    clean = gt - np.asarray(column_fill(gt, mask, cfg.image)) if prior == "column_fill" else gt
+
+    def oracle(params_, coord_term, x, log_snr, *, prior=None):
+        alpha, sigma = diffusion.alpha_sigma(log_snr)
+        a, s = diffusion.expand_to(alpha, x), diffusion.expand_to(sigma, x)
+        eps = (x - a * clean) / s
+        return eps if prediction == "eps" else a * eps - s * clean
+
+    monkeypatch.setattr(sampling, "denoise_cached", oracle)
+    out = np.asarray(sampling.sample_inpaint(params, jnp.asarray(gt), jnp.asarray(mask), sampling.per_sample_keys(None, 2), steps=8))
+    np.testing.assert_allclose(out, gt, atol=3e-3)

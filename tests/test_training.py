@@ -28,7 +28,7 @@ def test_loss_has_zero_gradient_on_known_pixels():
     noise = jax.random.normal(jax.random.key(1), eps_hat.shape)
     mask = jnp.broadcast_to((jnp.arange(16) % 4 != 0)[None, :, None], (2, 16, 64)).astype(jnp.float32)
     logsnr = jnp.array([-3.0, 4.0])
-    grad = jax.grad(lambda e: training.masked_eps_loss(e, noise, mask, logsnr, cfg)[0])(eps_hat)
+    grad = jax.grad(lambda e: training.masked_loss(e, noise, mask, logsnr, cfg)[0])(eps_hat)
     grad = np.asarray(grad)
     assert np.all(grad[:, ::4] == 0.0), "known rows must get exactly zero gradient"
     assert np.all(np.abs(grad[:, 1::4]) > 0)
@@ -40,11 +40,11 @@ def test_loss_values_and_weight_modes():
     noise = jnp.zeros_like(eps_hat)
     mask = jnp.zeros((2, 4, 8)).at[0, 0, 0].set(1.0).at[1].set(1.0)
     logsnr = jnp.array([0.0, jnp.log(10.0)])  # weights: min(1,5)/1 = 1 and 5/10 = 0.5
-    loss, per_sample = training.masked_eps_loss(eps_hat, noise, mask, logsnr, cfg)
+    loss, per_sample = training.masked_loss(eps_hat, noise, mask, logsnr, cfg)
     np.testing.assert_allclose(np.asarray(per_sample), [2.0, 2.0], rtol=1e-6)  # 2 channels x 1^2
     assert float(loss) == pytest.approx(2.0 * 0.75, rel=1e-5)  # mean(loss) * mean(weight)
     per = dataclasses.replace(cfg, diffusion=dataclasses.replace(cfg.diffusion, weight_mode="per_sample"))
-    loss_ps, _ = training.masked_eps_loss(eps_hat, noise, mask, logsnr, per)
+    loss_ps, _ = training.masked_loss(eps_hat, noise, mask, logsnr, per)
     assert float(loss_ps) == pytest.approx((2.0 * 1 + 2.0 * 0.5) / 2, rel=1e-5)
 
 
@@ -119,3 +119,52 @@ def test_unconditional_loss_covers_valid_pixels():
     images = _images(4).at[:, :, :10].set(-1.0)
     _, metrics = training.loss_and_metrics(state.weights, state, images, jax.random.key(0))
     assert float(metrics["masked_fraction"]) == pytest.approx(54 / 64)
+
+
+@pytest.mark.parametrize("prediction", ["eps", "v"])
+def test_residual_model_learns(prediction):
+    from lidarup_jax.config import DiffusionConfig
+
+    cfg = micro_config("c", learning_rate=3e-3, warmup_steps=5, total_steps=1000)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, prior="column_fill"), diffusion=DiffusionConfig(prediction=prediction))
+    state = training.init_train_state(cfg, jax.random.key(0))
+    images = _images(4)
+    eval_key = jax.random.key(7)
+    loss0 = float(training.loss_and_metrics(state.weights, state, images, eval_key)[0])
+    step = training.jit_train_step()
+    for _ in range(60):
+        state, _ = step(state, images)
+    loss1 = float(training.loss_and_metrics(state.weights, state, images, eval_key)[0])
+    assert np.isfinite(loss1) and loss1 < 0.7 * loss0, f"{loss0:.4f} -> {loss1:.4f}"
+
+
+def test_prior_needs_conditional_training():
+    cfg = micro_config("r2dm")
+    with pytest.raises(ValueError, match="prior needs conditional"):
+        dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, prior="column_fill"))
+
+
+def test_ignore_ray_drop_takes_invalid_truth_out_of_the_loss():
+    from lidarup_jax.config import DiffusionConfig, TrainConfig
+    from lidarup_jax.projection import validity_threshold
+
+    base_cfg = micro_config("c")
+    model = dataclasses.replace(base_cfg.model, prior="column_fill")
+    images = np.asarray(_images(2)).copy()
+    images[:, 1:4, :10] = -1.0  # ray drop in generated rows
+    other = images.copy()
+    other[:, 1:4, :10] = -0.9999  # also invalid (below the validity threshold), a different value
+    assert -0.9999 < validity_threshold(base_cfg.image)
+    key = jax.random.key(3)
+
+    def loss(ignore, imgs):
+        cfg = dataclasses.replace(base_cfg, model=model, diffusion=DiffusionConfig(prediction="v"),
+                                  train=dataclasses.replace(base_cfg.train, ignore_ray_drop=ignore))
+        state = training.init_train_state(cfg, jax.random.key(0))
+        return float(training.loss_and_metrics(state.weights, state, jnp.asarray(imgs), key)[0])
+
+    # ignored: the dropped pixels are neither targets nor inputs, so their stored value is irrelevant
+    assert loss(True, images) == loss(True, other)
+    assert loss(False, images) != loss(False, other)
+    with pytest.raises(ValueError, match="ignore_ray_drop needs a prior"):
+        micro_config("c", ignore_ray_drop=True)

@@ -25,7 +25,7 @@ import operator
 import os
 import threading
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -39,6 +39,7 @@ __all__ = [
     "BinDirectorySource",
     "TfdsSource",
     "CachedSource",
+    "MixedSource",
     "validate_points",
     "validate_image",
     "check_bin_file_size",
@@ -547,6 +548,54 @@ class BinDirectorySource(ScanSource):
     def __len__(self) -> int:
         return len(self.files)
 
+    @classmethod
+    def from_files(
+        cls, files: Sequence[os.PathLike | str], image_spec: Optional[ImageSpec] = None, *, on_error: str = "raise"
+    ) -> "BinDirectorySource":
+        """A source over an explicit list of scan files (kept in the given order).
+
+        Missing files raise FileNotFoundError; KITTI ``.bin`` sizes are checked as for a
+        directory (a bad one raises `BadScanError`, or is left out with ``on_error="skip"``).
+        """
+        paths = [Path(f) for f in files]
+        if not paths:
+            raise FileNotFoundError("BinDirectorySource.from_files: no files given")
+        for p in paths:
+            if not p.is_file():
+                raise FileNotFoundError(f"BinDirectorySource.from_files: {p} is not a file")
+        src = cls.__new__(cls)
+        ScanSource.__init__(src, on_error=on_error)
+        src.root = Path(os.path.commonpath([str(p.resolve().parent) for p in paths]))
+        src.spec, src.image_spec = _resolve_spec(image_spec, None)
+        good = []
+        for p in paths:
+            if _is_kitti_bin(p):
+                try:
+                    check_bin_file_size(p)
+                except BadScanError as err:
+                    if on_error == "raise":
+                        raise
+                    src._record_listing_skip(err)
+                    continue
+            good.append(p)
+        if not good:
+            raise BadScanError(paths[0], "empty", "every given file is bad")
+        src.files = tuple(good)
+        return src
+
+    def subset(self, indices: Sequence[int]) -> "BinDirectorySource":
+        """A source over some of these files (e.g. a train / held-out split), same settings.
+
+        The new source counts its own bad scans; ``indices`` index ``self.files``.
+        """
+        sub = BinDirectorySource.__new__(BinDirectorySource)
+        ScanSource.__init__(sub, on_error=self.on_error, max_bad_fraction=self.max_bad_fraction)
+        sub.root, sub.spec, sub.image_spec = self.root, self.spec, self.image_spec
+        sub.files = tuple(self.files[operator.index(i)] for i in indices)
+        if not sub.files:
+            raise ValueError("BinDirectorySource.subset: no files selected")
+        return sub
+
     def describe(self, index: int) -> str:
         return str(self.files[index])
 
@@ -681,3 +730,59 @@ class CachedSource(_LockPickling):
 
     def __repr__(self) -> str:
         return f"CachedSource({self.source!r}, {len(self._cache)}/{len(self)} cached)"
+
+
+class MixedSource:
+    """Several random-access sources as one, each repeated a whole number of times.
+
+    Index i runs through the parts in order; inside part k it wraps around that part, so a
+    part of n items repeated r times occupies n * r consecutive indices. Used to mix a few
+    real scans into a pool of generated ones (shuffling is the pipeline's job).
+
+    Args:
+      parts: sequence of (source, repeats) with repeats >= 1.
+    """
+
+    def __init__(self, parts: Sequence[tuple[Any, int]]):
+        parts = [(src, int(rep)) for src, rep in parts]
+        if not parts:
+            raise ValueError("MixedSource: no parts")
+        for src, rep in parts:
+            if rep < 1 or len(src) < 1:
+                raise ValueError(f"MixedSource: every part needs >= 1 item and repeats >= 1, got {len(src)} x {rep}")
+        self.parts = tuple(parts)
+        self._starts = np.cumsum([0] + [len(src) * rep for src, rep in parts])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def _locate(self, index) -> tuple[Any, int]:
+        i = operator.index(index)
+        i = i + len(self) if i < 0 else i
+        if not 0 <= i < len(self):
+            raise IndexError(f"MixedSource: index {index} out of range for {len(self)} items")
+        k = int(np.searchsorted(self._starts, i, side="right") - 1)
+        src = self.parts[k][0]
+        return src, (i - int(self._starts[k])) % len(src)
+
+    def __getitem__(self, index):
+        src, j = self._locate(index)
+        return src[j]
+
+    def try_get(self, index):
+        src, j = self._locate(index)
+        getter = getattr(src, "try_get", None)
+        return getter(j) if getter is not None else src[j]
+
+    def skip_stats(self):
+        """The first part's `SkipStats` that reports bad scans (else an empty one)."""
+        for src, _ in self.parts:
+            fn = getattr(src, "skip_stats", None)
+            if fn is not None:
+                stats = fn()
+                if stats.total_bad:
+                    return stats
+        return SkipStats()
+
+    def __repr__(self) -> str:
+        return "MixedSource(" + ", ".join(f"{src!r} x{rep}" for src, rep in self.parts) + ")"

@@ -152,3 +152,50 @@ def test_synthetic_source_is_deterministic_per_seed_and_index():
     assert not np.array_equal(SyntheticSource(4, seed=5)[3]["image"], item["image"])
     with pytest.raises(ValueError, match="num_scans"):
         SyntheticSource(0)
+
+
+def test_mixed_source_repeats_parts_in_order():
+    from lidarup_jax.data.sources import MixedSource
+
+    class Const(SyntheticSource):
+        def __init__(self, n, value):
+            super().__init__(n, seed=0)
+            self.value = value
+
+        def load(self, index):
+            return {"image": np.full((2, 4, 2), self.value + index, np.float32), "index": np.int64(index)}
+
+    mixed = MixedSource([(Const(2, 10.0), 3), (Const(3, 20.0), 1)])
+    assert len(mixed) == 9
+    values = [float(mixed[i]["image"][0, 0, 0]) for i in range(9)]
+    assert values == [10, 11, 10, 11, 10, 11, 20, 21, 22]
+    assert float(mixed[-1]["image"][0, 0, 0]) == 22 and float(mixed.try_get(4)["image"][0, 0, 0]) == 10
+    with pytest.raises(IndexError):
+        mixed[9]
+    with pytest.raises(ValueError, match="repeats"):
+        MixedSource([(Const(2, 0.0), 0)])
+
+
+def test_bin_directory_subset_is_a_split(tmp_path):
+    for f in kitti_bins()[:3]:
+        shutil.copy(f, tmp_path / f.name)
+    src = BinDirectorySource(tmp_path, ImageSpec(height=16, width=64))
+    train, held = src.subset([0, 1]), src.subset([2])
+    assert train.files == src.files[:2] and held.files == src.files[2:]
+    np.testing.assert_array_equal(held[0]["image"], src[2]["image"])
+    with pytest.raises(ValueError, match="no files"):
+        src.subset([])
+
+
+def test_source_from_explicit_files_keeps_their_order(tmp_path):
+    files = kitti_bins()[:2][::-1]
+    src = BinDirectorySource.from_files(files, ImageSpec(height=16, width=64))
+    assert src.files == tuple(files)
+    np.testing.assert_array_equal(src[0]["image"], BinDirectorySource(LIDAR / "kitti_hdl64e", ImageSpec(height=16, width=64))[1]["image"])
+    with pytest.raises(FileNotFoundError, match="not a file"):
+        BinDirectorySource.from_files([tmp_path / "missing.bin"])
+    bad = tmp_path / "cut.bin"
+    bad.write_bytes(files[0].read_bytes()[:100])  # not a whole number of points
+    with pytest.raises(BadScanError):
+        BinDirectorySource.from_files([bad])
+    assert len(BinDirectorySource.from_files([bad, files[0]], on_error="skip")) == 1

@@ -191,3 +191,36 @@ def test_sigterm_saves_a_checkpoint_before_exit(setup):
     assert "checkpoint saved at step" in out
     steps = _steps_on_disk(workdir)
     assert steps and steps[-1] >= 3
+
+
+def test_holdout_real_synthetic_mix_and_init_from(setup, reference, tmp_path):
+    from lidarup_jax.checkpoint import restore_params
+
+    ckpt = reference["workdir"] / "checkpoints"
+    start = restore_params(ckpt)
+    workdir = tmp_path / "mixed"
+    # --init-from takes the checkpoint's own config when --config is left out
+    cmd = [sys.executable, "-m", "experiments.train", "--init-from", str(ckpt), "--data-dir", str(setup["data"]),
+           "--workdir", str(workdir), "--num-threads", "1", "--holdout", "1", "--repeat-real", "3",
+           "--mix-synthetic", "4", "--steps", "3", "--eval-scans", "1", "--checkpoint-every", "3"]
+    res = subprocess.run(cmd, cwd=REPO, env=_env(setup), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    assert "3 .bin scans under" in res.stdout and "1 held out: odometry00_000015.bin" in res.stdout
+    assert "x3 + 4 built-in synthetic scans" in res.stdout and f"initialised from {ckpt}" in res.stdout
+    assert "4x upsampling on 1 held-out scans" in res.stdout
+    tuned = restore_params(workdir / "checkpoints")
+    a, b = jax.tree_util.tree_leaves(start.weights), jax.tree_util.tree_leaves(tuned.weights)
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
+    # the fine-tuned model starts from the checkpoint, not from a fresh init: it stays close to it
+    fresh = jax.tree_util.tree_leaves(init_train_state(setup["config"], jax.random.key(0)).weights)
+    dist = lambda u, v: sum(float(np.abs(np.asarray(p) - np.asarray(q)).sum()) for p, q in zip(u, v))
+    assert dist(a, b) < dist(fresh, b)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (("--holdout", "4"), "--holdout 4: need 0 < K < 4"),
+    (("--init-from", "/nonexistent/ckpt"), "--init-from"),
+])
+def test_bad_split_and_init_are_one_line_errors(setup, tmp_path, extra, message):
+    res = _run(setup, tmp_path / "bad", *extra, check=False)
+    assert res.returncode != 0 and message in (res.stderr + res.stdout)
