@@ -875,7 +875,9 @@ def _cmd_info(args) -> int:
     print(f"checkpoint: {path} (step {meta.get('step')}, {meta.get('format')})")
     print(f"config: {cfg.name}; image {s.height}x{s.width}, {_describe_table(s)}, depth {s.min_depth:g}-{s.max_depth:g} m")
     print(f"network: base {m.base_channels}, multipliers {list(m.channel_multipliers)}, {m.num_res_blocks} block(s)/level, "
-          f"attention {list(m.attention_levels)}, coords {m.coord_encoding}, {m.compute_dtype}")
+          f"attention {list(m.attention_levels)}, coords {m.coord_encoding}, {m.compute_dtype}, prior {m.prior}")
+    d = cfg.diffusion
+    print(f"diffusion: {d.prediction}-prediction, {d.sampler} sampler, log-SNR [{d.logsnr_min:g}, {d.logsnr_max:g}]")
     masks = "unconditional" if cfg.masks.unconditional else f"{', '.join(cfg.masks.families)}, ratios {list(cfg.masks.upsample_factors)}"
     print(f"trained masks: {masks}; evaluated at ratio {cfg.eval_ratio}, {cfg.sample_steps} steps")
     print(f"parameters: {n:,} ({n * 4 / 2**20:.1f} MiB as float32)")

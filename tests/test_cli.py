@@ -398,6 +398,7 @@ def test_info_prints_config_and_parameter_count(ckpt, capsys):
     rc, stdout, err = run(capsys, "info", ckpt)
     assert rc == 0, err
     assert "micro-cli" in stdout and f"{n:,}" in stdout and "64x64" in stdout and "random test weights" in stdout
+    assert "prior none" in stdout and "eps-prediction, ancestral sampler" in stdout
     rc, stdout, _ = run(capsys, "info", ckpt, "--json")
     info = json.loads(stdout)
     assert info["parameters"] == n and info["step"] == 7 and info["config"]["image"]["height"] == 64
