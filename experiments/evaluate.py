@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ratio", type=int, default=4, help="row upsampling factor (sparse input = rows 0, r, 2r, ...)")
     p.add_argument("--steps", type=int, nargs="+", default=list(DEFAULT_STEPS), help="sampling steps of 'ours' (one entry each)")
     p.add_argument("--methods", nargs="+", default=None,
-                   help="methods in table order (default: nearest bilinear bicubic, plus ours / r2dm when their checkpoint is given)")  # fmt: skip
+                   help="methods in table order (default: nearest bilinear bicubic fill, plus ours / r2dm when their checkpoint is given)")  # fmt: skip
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--batch-size", type=int, default=4, help="scans per sampler call (results do not depend on it)")
     p.add_argument("--samples", type=int, default=1, help="samples per scan for the uncertainty entries (>= 2 to enable)")
