@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     gt = np.stack(gts)
     sparse = gt[:, :: args.ratio]
     preds = {
-        m: np.asarray(evaluation._interpolate(sparse, ratio=args.ratio, method=m, domain="normalized", spec=spec))
+        m: np.asarray(evaluation.interpolate(sparse, ratio=args.ratio, method=m, domain="normalized", spec=spec))
         for m in ("nearest", "bilinear", "fill")
     }
     samples = evaluation.sample_ours(params, gt, np.arange(len(files)), args.steps, ratio=args.ratio, seed=args.seed)

@@ -85,11 +85,13 @@ from lidarup_jax.config import ImageSpec
 
 __all__ = [
     "METHODS",
+    "INTERPOLATION_METHODS",
     "SAMPLED_METHODS",
     "SYNTHETIC_SEED_OFFSET",
     "EvalSettings",
     "EvalOutput",
     "generated_mask",
+    "interpolate",
     "sample_key",
     "scan_keys",
     "sample_ours",
@@ -326,16 +328,16 @@ def repaint_nfe(steps: int = 32, resamples: int = 10, jump: int = 1) -> int:
 
 
 @functools.partial(jax.jit, static_argnames=("ratio", "method", "domain", "spec"))
-def _interpolate(sparse, *, ratio, method, domain, spec):
+def interpolate(sparse, *, ratio, method, domain, spec):
+    """An interpolation method of `INTERPOLATION_METHODS` on (..., h, W, 2) sparse rows ->
+    (..., h·r, W, 2); ``fill`` is `lidarup_jax.prior.column_fill` (``domain`` unused)."""
     if method == "fill":
         from lidarup_jax.prior import column_fill
 
-        sparse = jnp.asarray(sparse, jnp.float32)
-        lead, (h, w, c) = sparse.shape[:-3], sparse.shape[-3:]
-        flat = sparse.reshape((-1, h, w, c))
-        dense = jnp.zeros((flat.shape[0], h * ratio, w, c), jnp.float32).at[:, ::ratio].set(flat)
-        mask = jnp.broadcast_to(jnp.asarray(generated_mask(h * ratio, w, ratio), jnp.float32)[None], dense.shape[:3])
-        return column_fill(dense, mask, spec).reshape(lead + (h * ratio, w, c))
+        dense = jnp.repeat(jnp.asarray(sparse, jnp.float32), ratio, axis=-3)  # only rows 0, r, 2r, ... are read
+        flat = dense.reshape((-1,) + dense.shape[-3:])
+        mask = jnp.broadcast_to(jnp.asarray(generated_mask(*flat.shape[1:3], ratio), jnp.float32)[None], flat.shape[:3])
+        return column_fill(flat, mask, spec).reshape(dense.shape)
     return baselines.interpolate_rows(sparse, ratio, method, domain=domain, spec=spec)
 
 
@@ -738,7 +740,7 @@ def evaluate(
             for m in settings.methods:
                 if m in INTERPOLATION_METHODS:
                     t0 = time.perf_counter()
-                    out = _interpolate(jnp.asarray(sparse), ratio=settings.ratio, method=m, domain=settings.interpolation_domain, spec=spec)
+                    out = interpolate(jnp.asarray(sparse), ratio=settings.ratio, method=m, domain=settings.interpolation_domain, spec=spec)
                     preds[m] = np.asarray(out)
                     times[m].append((time.perf_counter() - t0, nb))
                 elif m == "ours":

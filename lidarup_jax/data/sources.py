@@ -521,6 +521,11 @@ class BinDirectorySource(ScanSource):
         files = list_scan_files(self.root, pattern)
         if not files:
             raise FileNotFoundError(f"BinDirectorySource: no files matching {pattern!r} under {self.root}")
+        self.files = self._check_listing(files, f"under {self.root}")
+
+    def _check_listing(self, files: Sequence[Path], where: str) -> tuple[Path, ...]:
+        """The files whose KITTI ``.bin`` size is sound; bad ones raise (listing them all) or,
+        with ``on_error="skip"``, are left out and counted. No good file at all always raises."""
         good, bad = [], []
         for p in files:
             if _is_kitti_bin(p):
@@ -530,20 +535,19 @@ class BinDirectorySource(ScanSource):
                     bad.append(err)
                     continue
             good.append(p)
-        if bad and on_error == "raise":
+        if bad and self.on_error == "raise":
             listing = "\n  ".join(str(e) for e in bad[:_MAX_EXAMPLES])
             more = f"\n  ... and {len(bad) - _MAX_EXAMPLES} more" if len(bad) > _MAX_EXAMPLES else ""
             raise BadScanError(
                 bad[0].name,
                 bad[0].reason,
-                f"{len(bad)} bad file(s) under {self.root} (use on_error='skip' to leave them out):\n  "
-                f"{listing}{more}",
+                f"{len(bad)} bad file(s) {where} (use on_error='skip' to leave them out):\n  {listing}{more}",
             )
         for err in bad:
             self._record_listing_skip(err)
         if not good:
-            raise BadScanError(self.root, "empty", f"every one of the {len(files)} files under {self.root} is bad")
-        self.files = tuple(good)
+            raise BadScanError(self.root, "empty", f"every one of the {len(files)} files {where} is bad")
+        return tuple(good)
 
     def __len__(self) -> int:
         return len(self.files)
@@ -567,20 +571,7 @@ class BinDirectorySource(ScanSource):
         ScanSource.__init__(src, on_error=on_error)
         src.root = Path(os.path.commonpath([str(p.resolve().parent) for p in paths]))
         src.spec, src.image_spec = _resolve_spec(image_spec, None)
-        good = []
-        for p in paths:
-            if _is_kitti_bin(p):
-                try:
-                    check_bin_file_size(p)
-                except BadScanError as err:
-                    if on_error == "raise":
-                        raise
-                    src._record_listing_skip(err)
-                    continue
-            good.append(p)
-        if not good:
-            raise BadScanError(paths[0], "empty", "every given file is bad")
-        src.files = tuple(good)
+        src.files = src._check_listing(paths, "given")
         return src
 
     def subset(self, indices: Sequence[int]) -> "BinDirectorySource":
