@@ -33,7 +33,7 @@ def main(argv=None) -> int:
 
     from lidarup_jax import error_analysis, evaluation, projection
     from lidarup_jax.checkpoint import CheckpointError, restore_params
-    from lidarup_jax.cli import default_checkpoint_path
+    from lidarup_jax.checkpoint import default_checkpoint_path
     from lidarup_jax.data.sources import read_scan
     from lidarup_jax.metrics import map_semantickitti_labels
 

@@ -1,7 +1,8 @@
 """Export a training run's EMA weights as a standalone inference checkpoint.
 
     python -m experiments.export --workdir runs/tiny --out lidarup_jax/assets/default_model \
-        --note "trained on 3000 built-in synthetic scans for 2400 steps on 2 CPU cores"
+        --note "trained on 3000 built-in synthetic scans for 2400 steps on 2 CPU cores" \
+        --train-files data/kitti/*.bin
 
 The exported directory is what `restore_params`, `lidarup upsample --checkpoint` and
 `experiments.evaluate --checkpoint` read. Provenance (the run's step, summary and the note) is
@@ -18,6 +19,22 @@ import tempfile
 from pathlib import Path
 
 
+def training_file_records(files) -> list[dict]:
+    """[{"path": as given, "sha256": hex digest of the file's bytes}] (provenance: lets a test
+    prove by content that no evaluation scan was trained on). Records already holding a hash
+    (e.g. from a run's summary.json) are kept as they are."""
+    import hashlib
+
+    out = []
+    for f in files:
+        if isinstance(f, dict) and "sha256" in f:
+            out.append({"path": str(f["path"]), "sha256": str(f["sha256"])})
+            continue
+        path = f["path"] if isinstance(f, dict) else str(f)
+        out.append({"path": path, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()})
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.export", description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", required=True, help="training work directory (its checkpoints/ folder is read)")
@@ -25,6 +42,9 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--note", default="", help="free-text provenance stored with the weights")
     p.add_argument("--extra-json", default=None, help="a JSON file whose object is stored as metadata too")
+    p.add_argument("--train-files", nargs="+", default=None, metavar="FILE",
+                   help="the scan files the run trained on, recorded with their SHA-256 as extra.training_files "
+                        "(default: the run's summary.json 'training_files', if it has them)")  # fmt: skip
     p.add_argument("--sampler", choices=("ancestral", "ddim"), default=None,
                    help="reverse step stored as the exported model's default (default: the run's config)")  # fmt: skip
     args = p.parse_args(argv)
@@ -47,6 +67,13 @@ def main(argv=None) -> int:
     summary = Path(args.workdir) / "summary.json"
     if summary.exists():
         extra["summary"] = json.loads(summary.read_text())
+    train_files = args.train_files or extra.get("summary", {}).get("training_files")
+    if train_files:
+        try:
+            extra["training_files"] = training_file_records(train_files)
+        except OSError as exc:
+            print(f"export: error: training file: {exc}", file=sys.stderr)
+            return 2
     if args.extra_json:
         extra.update(json.loads(Path(args.extra_json).read_text()))
     out = Path(args.out)

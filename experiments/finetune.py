@@ -88,7 +88,7 @@ def _table(before: dict, after: dict, steps: int) -> str:
 def run(args) -> dict:
     from experiments import train as train_mod
     from lidarup_jax.checkpoint import CheckpointError, restore_params
-    from lidarup_jax.cli import default_checkpoint_path
+    from lidarup_jax.checkpoint import default_checkpoint_path
     from lidarup_jax.data.sources import BinDirectorySource
 
     init_from = args.init_from or str(default_checkpoint_path())

@@ -11,6 +11,10 @@ Examples::
     # on a prepared TFDS dataset (see `python -m lidarup_jax.data.prepare`)
     python -m experiments.train --config c --dataset kitti360 --data-dir /data/tfds
 
+    # the paper configs train without augmentation, as the authors' code does; with azimuth
+    # roll + left-right flip and bfloat16 compute instead:
+    python -m experiments.train --config c --data-dir DIR --augment roll,flip --precision bfloat16
+
 A run resumes from the latest checkpoint in --workdir. SIGTERM (preemption) saves a
 checkpoint before exiting.
 """
@@ -58,6 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learning-rate", type=float, default=None, help="peak learning rate (default: the config's)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default: the config's)")
     p.add_argument("--log-every", type=int, default=None, help="steps between log lines (default: the config's)")
+    p.add_argument("--augment", default=None, metavar="LIST",
+                   help="input augmentations, comma-separated from roll, flip, or 'none' (default: the config's "
+                   "train.augment: none for the paper configs, as R2DM and the authors' code; roll,flip for tiny)")  # fmt: skip
+    p.add_argument("--precision", default=None, choices=("float32", "bfloat16"),
+                   help="network compute dtype (model.compute_dtype; weights, optimiser state and loss stay "
+                   "float32); default: the config's")  # fmt: skip
     p.add_argument("--synthetic-scans", type=int, default=1024, help="size of the synthetic training pool (cached in memory)")
     p.add_argument("--mix-synthetic", type=int, default=0, metavar="N",
                    help="with --data-dir: add N built-in synthetic scans to the training pool")  # fmt: skip
@@ -77,7 +87,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _override_train(config, args):
+    """The config with the command line's training overrides (--steps, --augment, --precision, ...)."""
+    from lidarup_jax.data.pipeline import augment_names
+
+    if getattr(args, "precision", None) is not None and args.precision != config.model.compute_dtype:
+        config = dataclasses.replace(config, model=dataclasses.replace(config.model, compute_dtype=args.precision))
     changes = {}
+    if getattr(args, "augment", None) is not None:
+        try:
+            changes["augment"] = augment_names(args.augment)
+        except ValueError as exc:
+            raise SystemExit(f"--augment: {exc}")
     if args.steps is not None:
         if args.steps < 1:
             raise SystemExit("--steps must be >= 1")
@@ -219,11 +239,15 @@ def run(args) -> dict:
         config = _override_train(base_config, args)
     except ValueError as exc:
         raise SystemExit(str(exc))
-    if init_params is not None and (init_params.config.model != config.model or init_params.config.image != config.image):
+    same_net = init_params is not None and dataclasses.replace(
+        init_params.config.model, compute_dtype=config.model.compute_dtype) == config.model  # fmt: skip
+    if init_params is not None and (not same_net or init_params.config.image != config.image):
         raise SystemExit(
             f"--init-from {args.init_from}: its network / image geometry ({init_params.config.name!r}) differs from "
             f"config {config.name!r}; leave --config out to fine-tune with the checkpoint's own config"
         )
+    if init_params is not None and init_params.config.model != config.model:  # only --precision differs
+        init_params = init_params.replace(config=dataclasses.replace(init_params.config, model=config.model))
     parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
     main_process = parallel.is_main_process()
     mesh = parallel.data_mesh()
@@ -245,7 +269,8 @@ def run(args) -> dict:
     panel_scan = (held_out if held_out is not None else source)[0]["image"] if jax.process_count() == 1 else None
     tc = config.train
     log(f"config {config.name!r}: {config.image.height}x{config.image.width}, base {config.model.base_channels}, "
-        f"batch {tc.batch_size}, {tc.total_steps} steps; data: {description}; workdir {workdir}; "
+        f"batch {tc.batch_size}, {tc.total_steps} steps, {config.model.compute_dtype} compute, "
+        f"augment {','.join(tc.augment) or 'none'}; data: {description}; workdir {workdir}; "
         f"{mesh.devices.size} device(s) in {jax.process_count()} process(es)")
 
     state = init_train_state(config, jax.random.key(args.seed), params=init_params)
@@ -258,6 +283,7 @@ def run(args) -> dict:
         num_threads=args.num_threads,
         shard_index=jax.process_index(),
         shard_count=jax.process_count(),
+        augment=tc.augment,
     )
     ckpt = TrainCheckpointer(workdir / "checkpoints", keep=tc.keep_checkpoints)
     try:

@@ -28,6 +28,8 @@ _EXPORTS = {
     "save_checkpoint": "lidarup_jax.checkpoint",
     "restore_params": "lidarup_jax.checkpoint",
     "CheckpointError": "lidarup_jax.checkpoint",
+    "default_checkpoint_path": "lidarup_jax.checkpoint",
+    "upsample_points": "lidarup_jax.cloud",
     "scan_to_image": "lidarup_jax.projection",
     "image_to_points": "lidarup_jax.projection",
 }

@@ -35,6 +35,8 @@ __all__ = [
     "restore_params",
     "read_meta",
     "list_steps",
+    "locate_checkpoint",
+    "default_checkpoint_path",
     "TrainCheckpointer",
 ]
 
@@ -121,8 +123,48 @@ def _resolve_step(path, step):
     return [step]
 
 
+TRAIN_SUBDIR = "checkpoints"  # where a training work directory keeps its checkpoints
+_ASSET = ("assets", "default_model")
+
+
+def locate_checkpoint(path) -> Path:
+    """The checkpoint directory for `path`: `path` itself, or ``path/checkpoints`` when `path` is a
+    training work directory (``experiments.train --workdir``) without checkpoints of its own."""
+    path = Path(path)
+    if not list_steps(path) and list_steps(path / TRAIN_SUBDIR):
+        return path / TRAIN_SUBDIR
+    return path
+
+
+def _assets_root():
+    from importlib import resources
+
+    return resources.files("lidarup_jax")
+
+
+def default_checkpoint_path(*, must_exist: bool = True) -> Path:
+    """The model shipped with the package: ``lidarup_jax/assets/default_model`` (an orbax checkpoint).
+
+    Raises:
+      FileNotFoundError: (with ``must_exist``) when the package was installed without it.
+    """
+    node = _assets_root().joinpath(*_ASSET)
+    path = Path(os.fspath(node)) if isinstance(node, os.PathLike) else None
+    if path is None:
+        raise FileNotFoundError(
+            "the default model cannot be read from this installation (a zipped package?); pass --checkpoint DIR"
+        )
+    if must_exist and not path.is_dir():
+        raise FileNotFoundError(
+            f"no default model installed at {path}; pass --checkpoint DIR (a lidarup-jax checkpoint directory, "
+            "e.g. one written by experiments/train.py or `lidarup convert-r2dm`)"
+        )
+    return path
+
+
 def read_meta(path, step: int | None = None) -> dict:
-    """The JSON metadata of a checkpoint (latest step by default)."""
+    """The JSON metadata of a checkpoint (latest step by default); `path` as for `restore_params`."""
+    path = locate_checkpoint(path)
     steps = _resolve_step(path, step)
     mgr = _manager(path, read_only=True)
     try:
@@ -163,9 +205,11 @@ def _restore_params_at(path, step: int) -> ModelParams:
 def restore_params(path, step: int | None = None) -> ModelParams:
     """Restore a `ModelParams` bundle (latest committed step unless `step` is given).
 
-    Works on directories from `save_checkpoint` and on training work directories (EMA weights).
+    `path`: a directory from `save_checkpoint` / `experiments.export`, a training run's checkpoint
+    directory, or the training work directory itself (its ``checkpoints/``; EMA weights).
     Raises CheckpointError with a clear message for a missing, corrupt or foreign checkpoint.
     """
+    path = locate_checkpoint(path)
     steps = _resolve_step(path, step)
     return _restore_params_at(path, steps[-1])
 

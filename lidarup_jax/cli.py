@@ -47,6 +47,26 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from lidarup_jax.checkpoint import default_checkpoint_path  # noqa: F401 - re-exported (it lived here)
+from lidarup_jax.cloud import (  # noqa: F401 - re-exported: these lived here before lidarup_jax.cloud
+    Geometry,
+    GeometryError,
+    Prepared,
+    aggregate_samples,
+    dense_elevations_deg,
+    dense_sensor,
+    describe_table,
+    generated_points,
+    model_coords,
+    pixel_centre_directions,
+    plan_geometry,
+    prepare_model,
+    prepare_scan,
+    report_maes,
+    scan_keys,
+    upsample_clouds,
+)
+
 __all__ = [
     "CLIError",
     "Geometry",
@@ -67,12 +87,11 @@ __all__ = [
 
 PROG = "lidarup"
 EXIT_OK, EXIT_FILES_FAILED, EXIT_ERROR = 0, 1, 2
-OUTPUT_FORMATS = ("bin", "ply", "pcd", "npy", "npz")
-_EXT = {"bin": ".bin", "ply": ".ply", "pcd": ".pcd", "npy": ".npy", "npz": ".npz"}
+OUTPUT_FORMATS = ("bin", "ply", "pcd", "npy", "npz", "las", "laz")
+_EXT = {"bin": ".bin", "ply": ".ply", "pcd": ".pcd", "npy": ".npy", "npz": ".npz", "las": ".las", "laz": ".laz"}
 _WRITE_FMT = {"bin": "kitti", "ply": "ply", "pcd": "pcd", "npy": "npy", "npz": "npz"}
 _DEFAULT_OUT = {"bin": "bin", "nuscenes": "bin", "pcd": "pcd", "ply": "ply", "npy": "npy", "npz": "npz"}
-_HOLDS_FIELDS = ("ply", "pcd", "npz")
-_ASSET = ("assets", "default_model")
+_HOLDS_FIELDS = ("ply", "pcd", "npz", "las", "laz")
 
 
 class CLIError(Exception):
@@ -86,32 +105,6 @@ def _one_line(text) -> str:
 # --------------------------------------------------------------------------------------------
 # Default model
 # --------------------------------------------------------------------------------------------
-
-
-def _assets_root():
-    from importlib import resources
-
-    return resources.files("lidarup_jax")
-
-
-def default_checkpoint_path(*, must_exist: bool = True) -> Path:
-    """The model shipped with the package: ``lidarup_jax/assets/default_model`` (an orbax checkpoint).
-
-    Raises:
-      FileNotFoundError: (with ``must_exist``) when the package was installed without it.
-    """
-    node = _assets_root().joinpath(*_ASSET)
-    path = Path(os.fspath(node)) if isinstance(node, os.PathLike) else None
-    if path is None:
-        raise FileNotFoundError(
-            "the default model cannot be read from this installation (a zipped package?); pass --checkpoint DIR"
-        )
-    if must_exist and not path.is_dir():
-        raise FileNotFoundError(
-            f"no default model installed at {path}; pass --checkpoint DIR (a lidarup-jax checkpoint directory, "
-            "e.g. one written by experiments/train.py or `lidarup convert-r2dm`)"
-        )
-    return path
 
 
 @contextlib.contextmanager
@@ -148,298 +141,6 @@ def _load_model(checkpoint: Optional[str]):
     except ValueError as exc:  # CheckpointError and config errors
         raise CLIError(_one_line(exc)) from None
     return params, path
-
-
-# --------------------------------------------------------------------------------------------
-# Geometry: which grid the input is projected onto, which grid the model fills
-# --------------------------------------------------------------------------------------------
-
-
-def dense_elevations_deg(beams_deg, ratio: int) -> np.ndarray:
-    """(H*r,) elevation table [deg] of a grid with r rows per real beam, top first.
-
-    Row k*r is beam k exactly; rows k*r + j (0 < j < r) lie at beam_k + j/r (beam_{k+1} - beam_k);
-    after the last beam the last spacing is continued. Needs >= 2 strictly decreasing beams.
-    """
-    beams = np.asarray(beams_deg, dtype=np.float64)
-    r = int(ratio)
-    if beams.ndim != 1 or beams.size < 2:
-        raise ValueError("dense_elevations_deg: need a table of at least 2 beams")
-    if not np.all(np.diff(beams) < 0):
-        raise ValueError("dense_elevations_deg: beams must be strictly decreasing (top first)")
-    steps = np.append(np.diff(beams), beams[-1] - beams[-2])  # spacing below each beam (negative)
-    frac = np.arange(r, dtype=np.float64) / r
-    return (beams[:, None] + frac[None, :] * steps[:, None]).reshape(-1)
-
-
-def dense_sensor(sensor, ratio: int):
-    """The Sensor whose grid has ``ratio`` rows per beam of ``sensor`` (row k*r = beam k).
-
-    A linear table stays linear (height * r, same span: row k*r has beam k's angle); a per-beam
-    table gets `dense_elevations_deg`. Width, range limits and origin are unchanged. This is the
-    inverse of `lidarup_jax.sensors.sparse_sensor`: ``sparse_sensor(dense_sensor(s, r), r)`` has
-    the beams of ``s``.
-    """
-    from lidarup_jax.projection import row_edges_deg
-    from lidarup_jax.sensors import get_sensor
-
-    sensor = get_sensor(sensor)
-    r = int(ratio)
-    if r < 1:
-        raise ValueError(f"ratio must be >= 1, got {ratio!r}")
-    if r == 1:
-        return sensor
-    if sensor.beam_azimuths_deg is not None:
-        raise ValueError(f"sensor {sensor.name!r}: per-beam azimuth offsets cannot be interpolated for a dense grid")
-    spec = sensor.image_spec
-    if spec.beam_elevations_deg is None:
-        new = dataclasses.replace(spec, height=spec.height * r)
-    else:
-        table = dense_elevations_deg(spec.beam_elevations_deg, r)
-        half = 0.5 * (table[-2] - table[-1])
-        new = dataclasses.replace(
-            spec,
-            height=int(table.size),
-            beam_elevations_deg=tuple(float(e) for e in table),
-            elevation_top_deg=float(max(spec.elevation_top_deg, table[0] + 1e-9)),
-            elevation_bottom_deg=float(min(spec.elevation_bottom_deg, table[-1] - half)),
-        )
-    out = dataclasses.replace(sensor, name=f"{sensor.name}x{r}", image_spec=new)
-    row_edges_deg(out)  # validates the table
-    return out
-
-
-@dataclasses.dataclass(frozen=True)
-class Geometry:
-    """How scans meet the model.
-
-    Attributes:
-      mode: "sparse" or "thin".
-      ratio: row factor r.
-      input: the Sensor the scan is projected onto for the network's known rows (sparse mode:
-        the sensor's own beams; thin mode: the thinned grid, for information).
-      dense: the Sensor of the model's H x W image (back-projection of generated rows).
-    """
-
-    mode: str
-    ratio: int
-    input: object
-    dense: object
-
-    @property
-    def height(self) -> int:
-        return self.dense.image_spec.height
-
-
-def _fit_to_model(sensor, model_spec):
-    """The sensor with the model's width and depth limits (its beams unchanged)."""
-    spec = dataclasses.replace(
-        sensor.image_spec, width=model_spec.width, min_depth=model_spec.min_depth, max_depth=model_spec.max_depth
-    )
-    return dataclasses.replace(sensor, image_spec=spec)
-
-
-def plan_geometry(config, sensor, mode: str = "auto", ratio: Optional[int] = None, *,
-                  checkpoint_name: str = "the checkpoint") -> Geometry:
-    """The grids for ``mode`` and ``ratio`` (see the module docstring).
-
-    ``mode="auto"``: "sparse" when the sensor has fewer beams than the model has rows, "thin"
-    when it has as many. ``ratio=None``: sparse -> model rows / beams; thin -> the config's
-    ``eval_ratio``. Raises CLIError (one line, with a hint) when the model's rows do not fit.
-    """
-    from lidarup_jax.sensors import sparse_sensor
-
-    mspec = config.image
-    fitted = _fit_to_model(sensor, mspec)
-    beams = fitted.image_spec.height
-    size = f"{mspec.height}x{mspec.width}"
-    if mode == "auto":
-        if beams == mspec.height:
-            mode = "thin"
-        elif beams < mspec.height:
-            mode = "sparse"
-        else:
-            raise CLIError(
-                f"{checkpoint_name} works on {size} range images, fewer rows than {sensor.name}'s {beams} beams; "
-                "use a checkpoint trained for this sensor"
-            )
-    if mode == "sparse":
-        if ratio is None:
-            if mspec.height % beams or mspec.height == beams:
-                raise CLIError(
-                    f"{checkpoint_name} works on {size} range images, which is not a whole multiple of "
-                    f"{sensor.name}'s {beams} beams; use a checkpoint with k x {beams} rows"
-                    + ("; to test the model on these dense scans use --mode thin" if mspec.height == beams else "")
-                )
-            ratio = mspec.height // beams
-        try:
-            dense = dense_sensor(fitted, ratio)
-        except ValueError as exc:
-            raise CLIError(str(exc)) from None
-        if dense.image_spec.height != mspec.height:
-            hint = ""
-            if mspec.height % beams == 0 and mspec.height // beams >= 2:
-                hint = f"; use --ratio {mspec.height // beams}"
-            elif beams == mspec.height:
-                hint = "; the scans already have the model's row count: to test the model on them use --mode thin"
-            raise CLIError(
-                f"{checkpoint_name} works on {size} range images, but {sensor.name} ({beams} beams) at --ratio {ratio} "
-                f"gives a {beams * ratio}-row dense image{hint}"
-            )
-        return Geometry("sparse", ratio, fitted, dense)
-    if mode == "thin":
-        if beams != mspec.height:
-            hint = f"; for a real {beams}-beam sensor use --mode sparse --ratio {mspec.height // beams}" if (
-                mspec.height % beams == 0 and mspec.height > beams) else ""
-            raise CLIError(
-                f"{checkpoint_name} works on {size} range images, but --mode thin keeps {sensor.name}'s own {beams} rows{hint}"
-            )
-        ratio = int(config.eval_ratio) if ratio is None else ratio
-        return Geometry("thin", ratio, sparse_sensor(fitted, ratio), fitted)
-    raise CLIError(f"unknown --mode {mode!r}; known: auto, sparse, thin")
-
-
-def model_coords(params, dense):
-    """(coords, replaced): the checkpoint's table when ``dense`` is the grid the model was trained
-    on (same size and elevation table), else ``ray_angles(dense)`` (H, W, 2) radians."""
-    import jax.numpy as jnp
-
-    from lidarup_jax.projection import elevation_table_deg, ray_angles
-
-    mspec = params.config.image
-    dspec = dense.image_spec
-    same = (
-        (mspec.height, mspec.width) == (dspec.height, dspec.width)
-        and dense.beam_azimuths_deg is None
-        and np.allclose(elevation_table_deg(mspec), elevation_table_deg(dspec), rtol=0.0, atol=1e-6)
-    )
-    if same:
-        return params.coords, False
-    return jnp.asarray(ray_angles(dense), jnp.float32), True
-
-
-def _describe_table(spec) -> str:
-    from lidarup_jax.projection import elevation_table_deg
-
-    e = elevation_table_deg(spec)
-    kind = "linear" if spec.beam_elevations_deg is None else "per-beam"
-    return f"{e[0]:+.2f}..{e[-1]:+.2f} deg {kind}"
-
-
-# --------------------------------------------------------------------------------------------
-# Per-scan numerics (numpy)
-# --------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class Prepared:
-    sparse: np.ndarray  # (H/r, W, 2) normalised known rows
-    kept: np.ndarray  # (M, 4) original points written to the output
-    truth: Optional[np.ndarray]  # (H, W, 2) dense image of the scan itself (thin mode)
-
-
-def prepare_scan(points: np.ndarray, geom: Geometry) -> Prepared:
-    """Sparse image and the original points that go to the output.
-
-    sparse mode: the scan on its own beams; every input point is kept.
-    thin mode: the scan's dense image, rows 0, r, 2r, ... as the sparse image; the points whose
-    pixel is on a kept row are kept (points outside the image's range or elevation are dropped).
-    """
-    from lidarup_jax.projection import pixel_indices, scan_to_image, thin_rows
-
-    if geom.mode == "sparse":
-        return Prepared(scan_to_image(points, geom.input), np.asarray(points, np.float32), None)
-    truth = scan_to_image(points, geom.dense)
-    rows, _, keep = pixel_indices(points, geom.dense)
-    kept = points[keep & (rows % geom.ratio == 0)]
-    return Prepared(thin_rows(truth, geom.ratio), np.asarray(kept, np.float32), truth)
-
-
-def aggregate_samples(samples: np.ndarray, spec):
-    """K samples (K, H, W, 2) -> depth, reflectance, valid, depth std (each (H, W)).
-
-    A pixel is valid when more than half of the samples return a point there; its depth [m] and
-    reflectance are the means over those samples and ``std`` their depth standard deviation [m]
-    (0 for K = 1).
-    """
-    from lidarup_jax.projection import denormalize
-
-    depth, refl, valid = (np.asarray(a) for a in denormalize(np.asarray(samples), spec))
-    k = depth.shape[0]
-    count = valid.sum(axis=0)
-    ok = 2 * count > k
-    n = np.maximum(count, 1).astype(np.float64)
-    d = np.where(valid, depth, 0.0).astype(np.float64)
-    mean_d = d.sum(axis=0) / n
-    mean_r = np.where(valid, refl, 0.0).sum(axis=0) / n
-    var = (np.where(valid, (depth - mean_d[None]) ** 2, 0.0)).sum(axis=0) / n
-    std = np.sqrt(np.maximum(var, 0.0))
-    z = np.zeros_like(mean_d)
-    return (np.where(ok, mean_d, z).astype(np.float32), np.where(ok, mean_r, z).astype(np.float32), ok,
-            np.where(ok, std, z).astype(np.float32))
-
-
-def pixel_centre_directions(sensor) -> np.ndarray:
-    """(H, W, 3) float64 unit ray directions through the centre of every pixel cell.
-
-    Rows: a per-beam table's beam angle (the centre of its cell), or the middle of a linear
-    table's row; columns: the middle of each column, 180 - 360 (j + 1/2) / W degrees. (The ray
-    angle table `ray_angles` uses cell *edges*, R2DM's convention; points placed there land on
-    the edge and re-project into a neighbouring pixel about half of the time.)
-    """
-    from lidarup_jax.projection import row_edges_deg
-
-    spec = sensor.image_spec
-    if spec.beam_elevations_deg is not None:
-        elev = np.asarray(spec.beam_elevations_deg, np.float64)
-    else:
-        edges = row_edges_deg(spec)
-        elev = 0.5 * (edges[:-1] + edges[1:])
-    azim = 180.0 - 360.0 * (np.arange(spec.width, dtype=np.float64) + 0.5) / spec.width
-    e = np.deg2rad(elev)[:, None]
-    a = np.deg2rad(azim)[None, :]
-    offsets = getattr(sensor, "beam_azimuths_deg", None)
-    if offsets is not None:
-        a = a + np.deg2rad(np.asarray(offsets, np.float64))[:, None]
-    e, a = np.broadcast_arrays(e, a)
-    return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
-
-
-def generated_points(depth, refl, valid, std, geom: Geometry):
-    """Points of the generated rows (row % r != 0): (G, 4) float32 and their depth std (G,) [m].
-
-    Each generated pixel becomes ``origin + depth * direction`` through the centre of its pixel
-    (`pixel_centre_directions`), so the cloud re-projects onto the same grid pixel for pixel.
-    """
-    spec = geom.dense.image_spec
-    gen = valid & (np.arange(spec.height)[:, None] % geom.ratio != 0)
-    dirs = pixel_centre_directions(geom.dense)[gen]
-    origin = np.asarray(getattr(geom.dense, "origin_m", (0.0, 0.0, 0.0)), np.float64)
-    xyz = origin + depth[gen].astype(np.float64)[:, None] * dirs
-    pts = np.concatenate([xyz, np.clip(refl[gen], 0.0, 1.0)[:, None]], axis=1).astype(np.float32)
-    return pts, std[gen].astype(np.float32)
-
-
-def _masked_depth_mae(pred_img, truth_img, geom: Geometry):
-    """(depth MAE [m], pixels) under the evaluation protocol 'masked' (`lidarup_jax.metrics`):
-    generated rows whose ground truth is valid; an empty prediction there counts as 0 m."""
-    from lidarup_jax.metrics import image_errors
-
-    spec = geom.dense.image_spec
-    mask = np.broadcast_to((np.arange(spec.height) % geom.ratio != 0)[:, None], truth_img.shape[:2])
-    m = image_errors(np.asarray(pred_img)[None], np.asarray(truth_img)[None], mask[None], spec, protocol="masked")
-    return float(m["masked/depth_mae_m"]), int(m["masked/num_pixels"])
-
-
-def _report_maes(depth, refl, valid, sparse, truth_img, geom: Geometry):
-    """(ours, bilinear) masked depth MAE, the same numbers `experiments.evaluate` reports."""
-    from lidarup_jax.baselines import interpolate_rows
-    from lidarup_jax.projection import normalize
-
-    spec = geom.dense.image_spec
-    ours = normalize(np.where(valid, depth, 0.0), np.where(valid, refl, 0.0), spec)
-    bilinear = np.asarray(interpolate_rows(np.asarray(sparse)[None], geom.ratio, "bilinear"))[0, : spec.height]
-    return _masked_depth_mae(ours, truth_img, geom), _masked_depth_mae(bilinear, truth_img, geom)[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -584,10 +285,18 @@ def _get_sensor(name):
 
 
 def _cmd_upsample(args) -> int:
+    from lidarup_jax.captures import is_capture, upsample_capture_command
+
+    if any(is_capture(p) for p in args.inputs):  # Velodyne / Ouster .pcap: decoded into revolutions
+        return upsample_capture_command(args)
     _positive("--steps", args.steps)
     _positive("--ratio", args.ratio, 2)
     _positive("--batch-size", args.batch_size)
     _positive("--samples", args.samples, 2)
+    from lidarup_jax import recordings
+
+    if any(recordings.is_recording(p) for p in args.inputs):  # ROS bags / MCAP: recording in, recording out
+        return recordings.cli_upsample(args)
     if args.report and args.mode == "sparse":
         raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
     sensor = _get_sensor(args.sensor)
@@ -607,8 +316,7 @@ def _cmd_upsample(args) -> int:
     geom = plan_geometry(params.config, sensor, args.mode, args.ratio, checkpoint_name=f"checkpoint {ckpt_path}")
     if args.report and geom.mode != "thin":
         raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
-    coords, replaced = model_coords(params, geom.dense)
-    params = params.replace(coords=coords)
+    params, replaced = prepare_model(params, geom)
     _notes(params.config, geom, replaced, args)
     _enable_compile_cache(args.compile_cache)
     outdir.mkdir(parents=True, exist_ok=True)
@@ -627,8 +335,8 @@ def _notes(config, geom: Geometry, replaced: bool, args) -> None:
     if replaced:
         print(
             f"{PROG}: note: ray angles for the model set to the {geom.dense.name} grid "
-            f"({geom.height}x{geom.dense.image_spec.width}, {_describe_table(geom.dense.image_spec)}); "
-            f"the model was trained on {_describe_table(config.image)}",
+            f"({geom.height}x{geom.dense.image_spec.width}, {describe_table(geom.dense.image_spec)}); "
+            f"the model was trained on {describe_table(config.image)}",
             file=sys.stderr,
         )
     if masks.unconditional:
@@ -655,11 +363,14 @@ def _say(text: str, quiet: bool) -> None:
 
 
 def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
-    """Upsample and write every planned file; returns the number of failed files (incl. ``failed``)."""
+    """Upsample and write every planned file; returns the number of failed files (incl. ``failed``).
+
+    File i of the run (in plan order) uses ``scan_keys(key(args.seed), [i])``: its output does
+    not depend on ``--batch-size``.
+    """
     import jax
 
     from lidarup_jax.data.formats import read_points
-    from lidarup_jax.sampling import upsample
 
     batch = min(args.batch_size, len(plans))
     k = args.samples or 1
@@ -673,38 +384,34 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
         for b0 in range(0, len(plans), batch):
             chunk = plans[b0 : b0 + batch]
             loaded = []
-            for path, out, fmt in chunk:
+            for i, (path, out, fmt) in enumerate(chunk):
                 t0 = time.perf_counter()
                 try:
                     pts = read_points(path)
-                    prep = prepare_scan(pts, geom)
+                    prepare_scan(pts, geom)  # validates the points before they join a batch
                 except (ValueError, OSError) as exc:
                     _skip(path, exc)
                     failed += 1
                     continue
-                loaded.append((path, out, fmt, pts.shape[0], prep, time.perf_counter() - t0))
+                loaded.append((b0 + i, path, out, fmt, pts, time.perf_counter() - t0))
             if loaded:
-                x = np.stack([item[4].sparse for item in loaded])
-                if x.shape[0] < batch:  # constant batch shape: one compilation per run
-                    x = np.concatenate([x, np.repeat(x[-1:], batch - x.shape[0], axis=0)])
-                x = np.repeat(x, k, axis=0)  # sample s of scan i at i * k + s
                 t0 = time.perf_counter()
                 try:
-                    key = jax.random.fold_in(base_key, b0 // batch)
-                    y = np.asarray(upsample(params, x, steps=args.steps, key=key, ratio=geom.ratio))
+                    keys = scan_keys(base_key, [item[0] for item in loaded])
+                    clouds = upsample_clouds(params, [item[4] for item in loaded], geom, steps=args.steps, samples=k,
+                                             keys=keys, pad_to=batch)  # constant batch shape: one compilation
                 except (ValueError, OSError) as exc:
                     for item in loaded:
-                        _skip(item[0], exc)
+                        _skip(item[1], exc)
                     failed += len(loaded)
                     bar.update(len(chunk))
                     continue
                 dt = time.perf_counter() - t0
                 t_sampling += dt
-                y = y.reshape((batch, k) + y.shape[1:])
-                for i, (path, out, fmt, n_in, prep, t_io) in enumerate(loaded):
+                for (_, path, out, fmt, _, t_io), cloud in zip(loaded, clouds):
                     t0 = time.perf_counter()
                     try:
-                        line, n_out, mae = _finish(path, out, fmt, n_in, prep, y[i], geom, args)
+                        line, n_out, mae = _finish(path, out, fmt, cloud, geom, args)
                     except (ValueError, OSError) as exc:
                         _skip(path, exc)
                         failed += 1
@@ -731,33 +438,37 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
     return failed
 
 
-def _finish(path, out: Path, fmt: str, n_in: int, prep: Prepared, samples: np.ndarray, geom: Geometry, args):
+def _finish(path, out: Path, fmt: str, cloud, geom: Geometry, args):
+    """Write one upsampled cloud; returns (the per-file line, points written, (ours, bilinear) MAE or None)."""
     from lidarup_jax.data.formats import write_points
 
-    spec = geom.dense.image_spec
-    depth, refl, valid, std = aggregate_samples(samples, spec)
-    gen, unc = generated_points(depth, refl, valid, std, geom)
-    pts = np.concatenate([prep.kept, gen], axis=0)
+    prep = cloud.prepared
     extras = None
     if fmt in _HOLDS_FIELDS:
-        extras = {"generated": np.concatenate([np.zeros(prep.kept.shape[0], np.uint8), np.ones(gen.shape[0], np.uint8)])}
+        extras = {"generated": cloud.generated.astype(np.uint8)}
         if args.samples:
-            extras["uncertainty"] = np.concatenate([np.zeros(prep.kept.shape[0], np.float32), unc])
+            extras["uncertainty"] = cloud.uncertainty
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_points(out, pts, fmt=_WRITE_FMT[fmt], extra_fields=extras)
-    line = f"{path} -> {out}: {n_in:,} points in"
+    if fmt in ("las", "laz"):  # LAS 1.4 via laspy (lidarup_jax.data.las); generated/uncertainty as extra dims
+        from lidarup_jax.data.las import write_las
+
+        write_las(out, cloud.points, extra_fields=extras)
+    else:
+        write_points(out, cloud.points, fmt=_WRITE_FMT[fmt], extra_fields=extras)
+    unc = cloud.uncertainty[cloud.generated]
+    line = f"{path} -> {out}: {cloud.num_input:,} points in"
     if geom.mode == "thin":
         line += f" ({prep.kept.shape[0]:,} on kept beams)"
-    line += f", {pts.shape[0]:,} out ({gen.shape[0]:,} generated"
+    line += f", {cloud.points.shape[0]:,} out ({cloud.num_generated:,} generated"
     if args.samples:
         line += f", median uncertainty {float(np.median(unc)) if unc.size else 0.0:.2f} m"
     line += ")"
     mae = None
     if args.report:
-        (m, n), b = _report_maes(depth, refl, valid, prep.sparse, prep.truth, geom)
+        (m, n), b = report_maes(cloud.depth_m, cloud.reflectance, cloud.valid, prep.sparse, prep.truth, geom)
         mae = (m, b)
         line += f", depth MAE {m:.3f} m on {n:,} px (protocol 'masked'; bilinear {b:.3f} m)"
-    return line, pts.shape[0], mae
+    return line, cloud.points.shape[0], mae
 
 
 # --------------------------------------------------------------------------------------------
@@ -794,6 +505,12 @@ def compose_dense_image(points: np.ndarray, generated, sensor, ratio: int) -> np
 
 
 def _cmd_show(args) -> int:
+    if args.rerun:
+        from lidarup_jax.rerun_view import show_command
+
+        return show_command(args)
+    if not args.output:
+        raise CLIError("-o OUTDIR is required (or use --rerun for the interactive view)")
     from lidarup_jax import viz
     from lidarup_jax.data.formats import read_fields, read_points
     from lidarup_jax.projection import scan_to_image
@@ -873,8 +590,8 @@ def _cmd_info(args) -> int:
         return EXIT_OK
     m, s = cfg.model, cfg.image
     print(f"checkpoint: {path} (step {meta.get('step')}, {meta.get('format')})")
-    print(f"config: {cfg.name}; image {s.height}x{s.width}, {_describe_table(s)}, depth {s.min_depth:g}-{s.max_depth:g} m")
-    print(f"network: base {m.base_channels}, multipliers {list(m.channel_multipliers)}, {m.num_res_blocks} block(s)/level, "
+    print(f"config: {cfg.name}; image {s.height}x{s.width}, {describe_table(s)}, depth {s.min_depth:g}-{s.max_depth:g} m")
+    print(f"network: base {m.base_channels}, multipliers {list(m.channel_multipliers)}, {_blocks_text(m)} block(s)/level, "
           f"attention {list(m.attention_levels)}, coords {m.coord_encoding}, {m.compute_dtype}, prior {m.prior}")
     d = cfg.diffusion
     print(f"diffusion: {d.prediction}-prediction, {d.sampler} sampler, log-SNR [{d.logsnr_min:g}, {d.logsnr_max:g}]")
@@ -885,6 +602,12 @@ def _cmd_info(args) -> int:
         print("extra: " + json.dumps(meta["extra"], sort_keys=True))
     print("full config: " + json.dumps(config_to_dict(cfg), sort_keys=True))
     return EXIT_OK
+
+
+def _blocks_text(m) -> str:
+    """Residual blocks per level: "3", or "[1, 2, 1, 2]" for per-level counts."""
+    n = m.num_res_blocks
+    return str(n) if isinstance(n, int) else str(list(n))
 
 
 def _cmd_convert(args) -> int:
@@ -958,7 +681,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     u = sub.add_parser("upsample", help="upsample scans (files or folders) into OUTDIR", description=_UPSAMPLE_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    u.add_argument("inputs", nargs="+", metavar="INPUT", help="point-cloud files or folders")
+    u.add_argument("inputs", nargs="+", metavar="INPUT", help="point-cloud files or folders, or one Velodyne/Ouster .pcap "
+                   "capture (each revolution becomes OUTDIR/<capture>_<index>.ply)")
     u.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
     u.add_argument("--checkpoint", metavar="CKPT", help="lidarup-jax checkpoint directory (default: the packaged model)")
     u.add_argument("--mode", choices=("auto", "sparse", "thin"), default="auto",
@@ -969,6 +693,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "thin mode the model's evaluation ratio, 4 for the paper's configs)")
     u.add_argument("--steps", type=int, default=8, help="reverse diffusion steps (default 8)")
     u.add_argument("--format", choices=OUTPUT_FORMATS, help="output format (default: the input's; nuScenes .pcd.bin -> KITTI .bin)")
+    u.add_argument("--meta", metavar="JSON", help="Ouster capture (.pcap): the sensor's metadata json (its beam angles "
+                   "define the sensor); Velodyne captures need none (the model is read from the packets)")
     u.add_argument("--samples", type=int, metavar="K", help="draw K >= 2 samples per scan: mean as output, per-point 'uncertainty' field")
     u.add_argument("--batch-size", type=int, default=4, metavar="N", help="scans per sampler call (default 4)")
     u.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -976,6 +702,10 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--compile-cache", metavar="DIR", help="JAX compilation cache folder, or 'off' "
                    "(default $LIDARUP_COMPILE_CACHE or ~/.cache/lidarup-jax/xla)")
     u.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    u.add_argument("--topic", metavar="TOPIC", help="recordings (ROS 1 .bag, ROS 2 bag folder, .mcap; -o is then the "
+                   "output recording): the PointCloud2 topic to upsample (default: the only one)")
+    u.add_argument("--output-topic", metavar="TOPIC", help="recordings: topic of the upsampled clouds (default TOPIC_dense)")
+    u.add_argument("--replace", action="store_true", help="recordings: write the upsampled clouds on TOPIC itself")
     u.set_defaults(handler=_cmd_upsample)
 
     s = sub.add_parser("show", help="draw range/reflectance images, bird's-eye and perspective views as PNGs",
@@ -984,12 +714,16 @@ def build_parser() -> argparse.ArgumentParser:
                        "OUT_compare.png (input vs output side by side). Use --sensor/--ratio of the upsample run so "
                        "an output is drawn on its dense grid.")
     s.add_argument("files", nargs="*", metavar="FILE", help="point-cloud files or folders")
-    s.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="folder for the PNGs (created)")
+    s.add_argument("-o", "--output", metavar="OUTDIR", help="folder for the PNGs (created); with --rerun a .rrd file "
+                   "(or a folder for view.rrd); without it --rerun opens the Rerun viewer")
     s.add_argument("--sensor", default="hdl64e", help=f"sensor preset for the range images: {sensors} (default hdl64e)")
     s.add_argument("--ratio", type=int, default=1, help="draw FILEs and the --compare output on the sensor's grid with r rows per beam")
     s.add_argument("--width", type=int, help="range-image columns (default: the sensor preset's)")
     s.add_argument("--extent", type=float, default=50.0, help="bird's-eye half-width in metres (default 50)")
     s.add_argument("--compare", nargs=2, metavar=("IN", "OUT"), help="an input scan and its upsampled output")
+    s.add_argument("--rerun", action="store_true", help="interactive 3D view (Rerun): input, output, generated points "
+                   "and uncertainty on a 'scan' timeline, range images beside; the i-th file without and the i-th "
+                   "with a 'generated' field are step i")
     s.set_defaults(handler=_cmd_show)
 
     i = sub.add_parser("info", help="print a checkpoint's config and parameter count")
@@ -1002,7 +736,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("outdir", metavar="OUTDIR")
     c.add_argument("--weights", action="store_true", help="use the raw training weights instead of the EMA weights")
     c.add_argument("--conditional", action="store_true",
-                   help="a Fast-LiDAR (conditional) checkpoint; default: an unconditional R2DM model (run with RePaint)")
+                   help="treat it as a conditional (mask-trained) model, run with upsample; default: detected from the "
+                   "file (a Fast-LiDAR checkpoint is conditional, an R2DM one unconditional, run with RePaint)")
     c.set_defaults(handler=_cmd_convert)
     return p
 
@@ -1017,7 +752,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     where = f"{PROG} {args.command}"
     try:
         return args.handler(args)
-    except CLIError as exc:
+    except (CLIError, GeometryError) as exc:
         print(f"{where}: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:

@@ -11,8 +11,8 @@ Named configurations (``load_config(name)``):
   resolution on azimuth crops and runs at full 64×1024 width; the shipped model's recipe: a
   residual model on the ``column_fill`` prior, v-prediction, ray drop out of the loss, DDIM
   (docs/QUALITY.md measures each).
-* ``"r2dm"`` — R2DM's unconditional model (loss over all valid pixels), for the RePaint
-  baseline.
+* ``"r2dm"`` — R2DM's unconditional model (loss over every pixel, as R2DM; see
+  ``TrainConfig.unconditional_loss``), for the RePaint baseline.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ __all__ = [
 ]
 
 MASK_FAMILIES = ("simple", "jitter", "pepper", "upsample")
+AUGMENTATIONS = ("roll", "flip")  # TrainConfig.augment
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,16 @@ class ImageSpec:
       beam_elevations_deg: optional per-row elevation table (degrees, top row first) for
         sensors with non-uniform beams; ``None`` means the linear table.
       min_depth, max_depth: valid range interval in metres (inclusive).
+      out_of_fov: points above the top row's cell or below the bottom row's: "clamp" (R2DM's
+        ``clip(0, H - 1)``: they land in the top / bottom row; with a per-beam table that is
+        the nearest beam, however far off) or "drop" (they are not projected).
+      out_of_range: points outside [min_depth, max_depth]: "occlude" (R2DM: every point with a
+        direction enters the nearest-wins z-buffer and a pixel whose nearest point is out of
+        range is empty, so a return closer than min_depth hides the points behind it) or
+        "drop" (such points are removed first; the pixel shows its nearest in-range point).
+      reflectance_norm: "stored" (R2DM and the authors' code: reflectance as stored, in
+        [0, 1]) or "minmax" (the paper's text: per scan, (r - min) / (max - min) over the
+        points the projection keeps; 0 for every point when max == min).
     """
 
     height: int = 64
@@ -58,8 +69,17 @@ class ImageSpec:
     beam_elevations_deg: Optional[tuple[float, ...]] = None
     min_depth: float = 1.45
     max_depth: float = 80.0
+    out_of_fov: str = "clamp"
+    out_of_range: str = "occlude"
+    reflectance_norm: str = "stored"
 
     def __post_init__(self):
+        if self.out_of_fov not in ("clamp", "drop"):
+            raise ValueError(f"ImageSpec: unknown out_of_fov {self.out_of_fov!r}; known: clamp, drop")
+        if self.out_of_range not in ("occlude", "drop"):
+            raise ValueError(f"ImageSpec: unknown out_of_range {self.out_of_range!r}; known: occlude, drop")
+        if self.reflectance_norm not in ("stored", "minmax"):
+            raise ValueError(f"ImageSpec: unknown reflectance_norm {self.reflectance_norm!r}; known: stored, minmax")
         if self.height <= 0 or self.width <= 0:
             raise ValueError(f"ImageSpec: height and width must be positive, got {self.height}x{self.width}")
         if not self.elevation_top_deg > self.elevation_bottom_deg:
@@ -84,7 +104,9 @@ class ModelConfig:
       data_channels: channels of the range image (depth, reflectance) = 2.
       base_channels: width of level 1; level k has base_channels * channel_multipliers[k].
       channel_multipliers: one entry per resolution level (level 1 does not downsample).
-      num_res_blocks: residual blocks per level.
+      num_res_blocks: residual blocks per level: one int for every level, or a tuple with one
+        count per level (R2DM's ``num_residual_blocks`` list; the up block of a level has as
+        many as its down block). `blocks_per_level` always gives the tuple.
       attention_levels: per level, whether that level has self-attention (R2DM: lowest only).
       num_groups: GroupNorm groups; gn_eps: GroupNorm epsilon.
       num_heads: self-attention heads.
@@ -96,12 +118,14 @@ class ModelConfig:
         "column_fill": the network also sees `lidarup_jax.prior.column_fill` of the known
         pixels (data_channels extra input channels) and the diffusion runs on the residual
         image - prior (a residual model; our CPU default, see docs/QUALITY.md).
+      temb_channels: width of the time-embedding MLP (R2DM's ``temb_channels``); None means
+        R2DM's default 4 * base_channels (see `time_embedding_channels`).
     """
 
     data_channels: int = 2
     base_channels: int = 64
     channel_multipliers: tuple[int, ...] = (1, 2, 4, 8)
-    num_res_blocks: int = 3
+    num_res_blocks: int | tuple[int, ...] = 3
     attention_levels: tuple[bool, ...] = (False, False, False, True)
     num_groups: int = 8
     gn_eps: float = 1e-6
@@ -111,8 +135,21 @@ class ModelConfig:
     dropout: float = 0.0
     compute_dtype: str = "float32"
     prior: str = "none"
+    temb_channels: Optional[int] = None
 
     def __post_init__(self):
+        if isinstance(self.num_res_blocks, list):  # e.g. from JSON: keep the config hashable
+            object.__setattr__(self, "num_res_blocks", tuple(self.num_res_blocks))
+        n = self.num_res_blocks
+        counts = n if isinstance(n, tuple) else (n,)
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in counts) or not counts:
+            raise ValueError(f"ModelConfig: num_res_blocks must be an int >= 1 or a tuple of them, got {n!r}")
+        if isinstance(n, tuple) and len(n) != len(self.channel_multipliers):
+            raise ValueError(
+                f"ModelConfig: num_res_blocks {n} needs one entry per level ({len(self.channel_multipliers)} levels)"
+            )
+        if self.temb_channels is not None and self.temb_channels < 1:
+            raise ValueError(f"ModelConfig: temb_channels must be >= 1 or None, got {self.temb_channels!r}")
         if self.prior not in ("none", "column_fill"):
             raise ValueError(f"ModelConfig: unknown prior {self.prior!r}; known: none, column_fill")
         if len(self.attention_levels) != len(self.channel_multipliers):
@@ -121,15 +158,33 @@ class ModelConfig:
             raise ValueError(f"ModelConfig: unknown coord_encoding {self.coord_encoding!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"ModelConfig: compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
-        for m in self.channel_multipliers:
-            if (self.base_channels * m) % self.num_groups:
-                raise ValueError("ModelConfig: every level's channels must be divisible by num_groups")
+        widths = [self.base_channels] + [self.base_channels * m for m in self.channel_multipliers]
+        if any(w % self.num_groups for w in widths):
+            raise ValueError(f"ModelConfig: every level's channels {widths} must be divisible by num_groups {self.num_groups}")
+        for k, attn in enumerate(self.attention_levels):
+            # the down block of level k attends at width C_{k+1}, its up block at C_k
+            if attn and (widths[k + 1] % self.num_heads or widths[k] % self.num_heads):
+                raise ValueError(
+                    f"ModelConfig: num_heads {self.num_heads} must divide the attention widths "
+                    f"{widths[k + 1]} and {widths[k]} of level {k}"
+                )
         if self.dropout != 0.0:
             raise ValueError("ModelConfig: only dropout=0 is supported (as in R2DM config H)")
 
     @property
     def num_levels(self) -> int:
         return len(self.channel_multipliers)
+
+    @property
+    def blocks_per_level(self) -> tuple[int, ...]:
+        """Residual blocks of each level (down and up block alike), one entry per level."""
+        n = self.num_res_blocks
+        return n if isinstance(n, tuple) else (n,) * self.num_levels
+
+    @property
+    def time_embedding_channels(self) -> int:
+        """Width of the time embedding MLP: ``temb_channels``, or R2DM's default 4 * base_channels."""
+        return 4 * self.base_channels if self.temb_channels is None else self.temb_channels
 
     @property
     def input_channels(self) -> int:
@@ -148,6 +203,9 @@ class DiffusionConfig:
       weight_mode: "batch_mean" (the authors' code: mean(loss) * mean(weight), a quirk of
         broadcasting) or "per_sample" (min-SNR as intended).
       clip_x0: clamp the predicted clean image to [-1, 1] in the sampler.
+      clamp_output: clamp the final sample to [-1, 1], as the authors' sampling scripts do
+        (`inpaint_and_save.py`, R2DM's `completion_demo.py`); the last step's noise can
+        otherwise leave the range by ~2e-3. Known pixels are returned unchanged either way.
       sampler: "ancestral" (the code's default) or "ddim".
       prediction: what the network outputs: "eps" (the paper / R2DM: the noise) or "v"
         (v = alpha * eps - sigma * x0, Salimans & Ho 2022), whose clean-image estimate stays
@@ -161,6 +219,7 @@ class DiffusionConfig:
     min_snr_gamma: Optional[float] = 5.0
     weight_mode: str = "batch_mean"
     clip_x0: bool = True
+    clamp_output: bool = True
     sampler: str = "ancestral"
     prediction: str = "eps"
 
@@ -196,6 +255,16 @@ class MaskConfig:
       jitter_thickness: (min, max) thickness of a jitter line in rows.
       pepper_p: range of the per-pixel masking probability of pepper noise.
       mixing: "per_batch" (the code: one family per batch) or "per_sample".
+      style: how the families are drawn. "code" (the authors' training code, the faithful
+        default): with more than one family "simple" is never drawn (the code's mixed task
+        list is complex/pepper/upsample), a jitter line of thickness t paints 2t rows around
+        its walk, runs only over a random block of start rows [r0, r1) and columns
+        [c0, c1) (r0 ~ U{0..H/2}, r1 ~ U{H/2..H-1}, likewise for columns), and walks as the
+        code's `add_complex_sparsity` does; several upsample factors mean every integer
+        from min to max (the code's 2-8x line, ``randint(2, 8)``). "text" (the paper's
+        text): every listed family is drawn, jitter lines span the full width with
+        thickness t rows, and k is drawn from `upsample_factors` as listed. See
+        `drawn_families` and `lidarup_jax.masks`.
     """
 
     families: tuple[str, ...] = ("upsample",)
@@ -205,8 +274,16 @@ class MaskConfig:
     jitter_thickness: tuple[int, int] = (1, 2)
     pepper_p: tuple[float, float] = (0.1, 0.8)
     mixing: str = "per_batch"
+    style: str = "code"
 
     def __post_init__(self):
+        if self.style not in ("code", "text"):
+            raise ValueError(f"MaskConfig: unknown style {self.style!r}; known: code, text")
+        if self.style == "code" and self.families and not self.drawn_families:
+            raise ValueError(f"MaskConfig: style 'code' never draws 'simple' with other families; {self.families} leaves nothing")
+        lo, hi = self.jitter_thickness
+        if not 1 <= lo <= hi:
+            raise ValueError(f"MaskConfig: jitter_thickness must be (min, max) with 1 <= min <= max, got {self.jitter_thickness}")
         for f in self.families:
             if f not in MASK_FAMILIES:
                 raise ValueError(f"MaskConfig: unknown mask family {f!r}; known: {MASK_FAMILIES}")
@@ -221,6 +298,15 @@ class MaskConfig:
     def unconditional(self) -> bool:
         return len(self.families) == 0
 
+    @property
+    def drawn_families(self) -> tuple[str, ...]:
+        """The families training actually draws: `families`, less "simple" when style is
+        "code" and there is more than one family (configs e/f then train on J+P+U, g on P+U,
+        h on J+U)."""
+        if self.style == "code" and len(self.families) > 1:
+            return tuple(f for f in self.families if f != "simple")
+        return self.families
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -234,7 +320,18 @@ class TrainConfig:
       grad_clip_norm: global gradient-norm clipping threshold (None: no clipping).
       ema_decay, ema_every, ema_start: EMA of weights, updated every `ema_every` steps after
         `ema_start` (before that the EMA copies the weights).
+      ema_schedule: "ema_pytorch" (the authors' code, ema-pytorch 0.3.0: the EMA is touched on
+        every `ema_every`-th step only, and after `ema_start` its decay ramps up as
+        min(ema_decay, 1 - (1 + e)^(-2/3)), e = step - ema_start - 1; ≈ 0.80 at first) or
+        "constant" (the fixed `ema_decay` from the first update on). See
+        `lidarup_jax.training.ema_rule`.
+      unconditional_loss: loss region of an unconditional config (no mask families): "all"
+        (R2DM: every pixel and channel, the squared error averaged over C*H*W) or "valid"
+        (only pixels whose depth channel is > -1, summed over channels per pixel).
       crop_width: train on random azimuth crops of this many columns (None: full width).
+      augment: input-pipeline augmentations, from "roll" (a random whole-column rotation in
+        azimuth) and "flip" (a left-right mirror with probability 1/2); () (R2DM and the
+        authors' code: none) for the paper configs.
       checkpoint_every, log_every, keep_checkpoints: loop bookkeeping.
       ignore_ray_drop: generated pixels whose ground truth is invalid (ray drop, no return)
         are left out of the loss and their target becomes the prior's value (a residual of 0),
@@ -256,16 +353,33 @@ class TrainConfig:
     ema_every: int = 10
     ema_start: int = 10_000
     crop_width: Optional[int] = None
+    augment: tuple[str, ...] = ()
     checkpoint_every: int = 5_000
     log_every: int = 100
     keep_checkpoints: int = 3
     ignore_ray_drop: bool = False
+    ema_schedule: str = "ema_pytorch"
+    unconditional_loss: str = "all"
 
     def __post_init__(self):
         if self.batch_size < 1:
             raise ValueError("TrainConfig: batch_size must be >= 1")
         if self.total_steps < 1 or self.warmup_steps < 0:
             raise ValueError("TrainConfig: total_steps must be >= 1 and warmup_steps >= 0")
+        if self.ema_schedule not in ("ema_pytorch", "constant"):
+            raise ValueError(f"TrainConfig: unknown ema_schedule {self.ema_schedule!r}; known: ema_pytorch, constant")
+        if self.ema_every < 1 or self.ema_start < 0:
+            raise ValueError("TrainConfig: ema_every must be >= 1 and ema_start >= 0")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"TrainConfig: ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.unconditional_loss not in ("all", "valid"):
+            raise ValueError(f"TrainConfig: unknown unconditional_loss {self.unconditional_loss!r}; known: all, valid")
+        if isinstance(self.augment, list):  # e.g. from JSON: keep the config hashable
+            object.__setattr__(self, "augment", tuple(self.augment))
+        if isinstance(self.augment, str) or any(a not in AUGMENTATIONS for a in self.augment):
+            raise ValueError(f"TrainConfig: augment must be a tuple of {AUGMENTATIONS}, got {self.augment!r}")
+        if len(set(self.augment)) != len(self.augment):
+            raise ValueError(f"TrainConfig: augment lists an augmentation twice: {self.augment!r}")
 
 
 @dataclass(frozen=True)
@@ -330,6 +444,8 @@ def _tiny() -> Config:
             checkpoint_every=100,
             log_every=10,
             ignore_ray_drop=True,
+            ema_schedule="constant",
+            augment=("roll", "flip"),
         ),
     )
 

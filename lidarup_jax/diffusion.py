@@ -147,8 +147,10 @@ def ancestral_step(x_t, eps_hat, logsnr_t, logsnr_s, noise, clip=True):
     """One ancestral step of p(x_s | x_t), s < t (lambda_s > lambda_t).
 
     c = -expm1(lambda_t - lambda_s); mean = alpha_s (x_t (1 - c) / alpha_t + c x0_hat);
-    std = sigma_s sqrt(c). As in the original code the noise is always added (the final step to
-    t = 0 adds std = sigma(15) ~ 5.5e-4).
+    std = sigma_s sqrt(c) (R2DM's form; the Fast-LiDAR fork writes sqrt(sigma_s^2 c), which
+    differs in the last bit on some steps). As in the original code the noise is always added
+    (the final step to t = 0 adds std = sigma(15) ~ 5.5e-4). Checked against both codes'
+    recorded steps to a few float32 ulps (tests/test_sampling_parity.py).
 
     Args:
       x_t: (B, H, W, C); eps_hat: network output, like x_t; logsnr_t, logsnr_s: (B,) or scalars;

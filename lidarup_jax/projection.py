@@ -15,14 +15,22 @@ Geometry (SPEC.md, "spherical-1024"), for a point p = (x, y, z) seen from the pr
   ``(180° - 360° (j+1)/W, 180° - 360° j/W]`` and its table angle is the upper edge. With per-beam
   azimuth offsets (``Sensor.beam_azimuths_deg``, e.g. Ouster), row i's azimuths are shifted by
   offset_i before the column is computed, and row i's table azimuths include the offset.
-* A point is kept when ``d > 0``, ``min_depth <= d <= max_depth`` and its elevation falls inside
-  a row. Where several points fall into one pixel the nearest wins (R2DM writes far-to-near);
-  exact ties go to the lowest point index.
+* Out-of-FOV points (``spec.out_of_fov``): "clamp" (default, R2DM's ``clip(0, H - 1)``) puts
+  points above the top cell into row 0 and points below the bottom cell into row H - 1 (with a
+  per-beam table: the nearest beam, however far off); "drop" leaves them out.
+* Out-of-range points (``spec.out_of_range``): "occlude" (default, R2DM) lets every point with
+  ``d > 0`` enter the z-buffer; a pixel whose nearest point lies outside
+  ``[min_depth, max_depth]`` is then empty (a return closer than ``min_depth``, e.g. from the
+  vehicle, hides the points behind it). "drop" removes such points first.
+* A point is *kept* when ``d > 0``, ``min_depth <= d <= max_depth`` and (with "drop") its
+  elevation falls inside a row. Where several points fall into one pixel the nearest wins (R2DM
+  writes far-to-near); exact ties go to the lowest point index.
 
 Image channels (``(H, W, 2)`` float32, ``[..., 0]`` depth, ``[..., 1]`` reflectance):
 
 * valid pixel: depth channel ``2 log2(d + 1) / log2(max_depth + 1) - 1`` and reflectance channel
-  ``2 r - 1`` (reflectance as stored, in [0, 1]);
+  ``2 r - 1``: reflectance as stored, in [0, 1] (``spec.reflectance_norm == "stored"``), or
+  min-max normalised over the scan's kept points ("minmax", the paper's text);
 * invalid pixel: ``-1`` in both channels.
 
 A valid pixel's depth channel is at least ``v_min = 2 log2(min_depth + 1)/log2(max_depth + 1) - 1``
@@ -34,7 +42,8 @@ two rules agree.
 
 Input points are (N, >=4) x, y, z [m], reflectance in [0, 1] (extra columns ignored). NaN/inf
 in the first four columns raise ValueError by default; ``nonfinite="drop"`` ignores such points.
-Reflectance outside [0, 1] raises (raw 0-255 intensities must be divided by 255 first).
+Reflectance outside [0, 1] raises (raw 0-255 intensities must be divided by 255 first), except
+with ``reflectance_norm="minmax"``, which accepts any finite scale.
 
 I/O-side functions (`pixel_indices`, `point_index_image`, `points_to_depth_reflectance`,
 `scan_to_image`, `image_to_points`) are numpy and compute angles in float64. `normalize`,
@@ -181,7 +190,7 @@ def row_edges_deg(spec: SpecLike) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def _check_points(points, nonfinite: str) -> tuple[np.ndarray, np.ndarray]:
+def _check_points(points, nonfinite: str, check_reflectance: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Validated float64 copy of points (N, >=4) and the mask of rows to consider."""
     if nonfinite not in _NONFINITE_MODES:
         raise ValueError(f"nonfinite must be one of {_NONFINITE_MODES}, got {nonfinite!r}")
@@ -200,7 +209,7 @@ def _check_points(points, nonfinite: str) -> tuple[np.ndarray, np.ndarray]:
             f"{bad[0]}); pass nonfinite='drop' to ignore them"
         )
     refl = pts[finite, 3]
-    if refl.size and (refl.min() < 0.0 or refl.max() > 1.0):
+    if check_reflectance and refl.size and (refl.min() < 0.0 or refl.max() > 1.0):
         hint = " (raw 0-255 intensities? divide by 255)" if refl.max() <= 255.0 and refl.min() >= 0 else ""
         raise ValueError(
             f"reflectance (column 3) must lie in [0, 1]; got values in [{refl.min():g}, {refl.max():g}]{hint}"
@@ -209,13 +218,19 @@ def _check_points(points, nonfinite: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _project(points, spec: SpecLike, nonfinite: str):
-    """rows (N,), cols (N,) int64 (-1 where not kept), keep (N,) bool, dist (N,) f64, pts f64."""
+    """Pixel of every point under the spec's out_of_fov / out_of_range rules.
+
+    Returns rows (N,), cols (N,) int64 (-1 where the point enters no pixel), placed (N,) bool
+    (the point enters the z-buffer), in_range (N,) bool, dist (N,) f64, pts (N, 4) f64.
+    Kept points are ``placed & in_range``.
+    """
     image_spec, origin, offsets = _resolve(spec)
-    pts, finite = _check_points(points, nonfinite)
+    pts, finite = _check_points(points, nonfinite, check_reflectance=image_spec.reflectance_norm == "stored")
     h, w = image_spec.height, image_spec.width
     xyz = np.where(finite[:, None], pts[:, :3] - origin, 0.0)
     dist = np.sqrt(np.sum(xyz * xyz, axis=1))
-    keep = finite & (dist > 0.0) & (dist >= image_spec.min_depth) & (dist <= image_spec.max_depth)
+    placed = finite & (dist > 0.0)
+    in_range = placed & (dist >= image_spec.min_depth) & (dist <= image_spec.max_depth)
     safe = np.where(dist > 0.0, dist, 1.0)
     elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / safe, -1.0, 1.0)))
     if image_spec.beam_elevations_deg is None:
@@ -223,15 +238,20 @@ def _project(points, spec: SpecLike, nonfinite: str):
     else:
         ascending = row_edges_deg(image_spec)[::-1]
         rows = h - np.searchsorted(ascending, elev, side="left")
-    keep &= (rows >= 0) & (rows < h)
-    rows = np.where(keep, rows, -1).astype(np.int64)
+    if image_spec.out_of_fov == "clamp":
+        rows = np.clip(rows, 0, h - 1)
+    else:
+        placed &= (rows >= 0) & (rows < h)
+    if image_spec.out_of_range == "drop":
+        placed &= in_range
+    rows = np.where(placed, rows, -1).astype(np.int64)
     azim = np.arctan2(xyz[:, 1], xyz[:, 0])
     if offsets is not None:
         azim = azim - np.deg2rad(offsets)[np.maximum(rows, 0)]
     u = np.mod((-azim / np.pi + 1.0) / 2.0, 1.0)
     cols = np.mod(np.floor(u * w).astype(np.int64), w)
-    cols = np.where(keep, cols, -1)
-    return rows, cols, keep, dist, pts
+    cols = np.where(placed, cols, -1)
+    return rows, cols, placed, in_range & placed, dist, pts
 
 
 def pixel_indices(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error"):
@@ -245,25 +265,30 @@ def pixel_indices(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "err
 
     Returns:
       rows, cols: (N,) int64, -1 for points that are not kept.
-      keep: (N,) bool, the point is in range and inside the image's elevation span.
+      keep: (N,) bool, the point has a direction, is in range and (with ``out_of_fov="drop"``)
+        inside the image's elevation span. A kept point may still be hidden by a nearer one
+        (with ``out_of_range="occlude"`` also by a nearer out-of-range one).
     """
-    rows, cols, keep, _, _ = _project(points, spec, nonfinite)
-    return rows, cols, keep
+    rows, cols, _, keep, _, _ = _project(points, spec, nonfinite)
+    return np.where(keep, rows, -1), np.where(keep, cols, -1), keep
 
 
 def _winners(points, spec: SpecLike, nonfinite: str):
+    """(H, W) index of each pixel's point (-1: empty), dist (N,), pts (N, 4), keep (N,)."""
     image_spec = as_image_spec(spec)
-    rows, cols, keep, dist, pts = _project(points, spec, nonfinite)
+    rows, cols, placed, keep, dist, pts = _project(points, spec, nonfinite)
     h, w = image_spec.height, image_spec.width
-    idx = np.flatnonzero(keep)
+    idx = np.flatnonzero(placed)
     pix = rows[idx] * w + cols[idx]
     order = np.lexsort((idx, dist[idx], pix))  # by pixel, then nearest, then lowest index
     pix_sorted = pix[order]
     first = np.ones(pix_sorted.shape, dtype=bool)
     first[1:] = pix_sorted[1:] != pix_sorted[:-1]
     index = np.full(h * w, -1, dtype=np.int64)
-    index[pix_sorted[first]] = idx[order][first]
-    return index.reshape(h, w), dist, pts
+    winner = idx[order][first]
+    # "occlude": a pixel whose nearest point is out of range stays empty
+    index[pix_sorted[first]] = np.where(keep[winner], winner, -1)
+    return index.reshape(h, w), dist, pts, keep
 
 
 def point_index_image(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error") -> np.ndarray:
@@ -273,6 +298,16 @@ def point_index_image(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = 
     ``idx >= 0``. Arguments as in `pixel_indices`.
     """
     return _winners(points, spec, nonfinite)[0]
+
+
+def _normalised_reflectance(refl: np.ndarray, keep: np.ndarray, spec: ImageSpec) -> np.ndarray:
+    """(N,) reflectance after ``spec.reflectance_norm`` (min-max over the kept points)."""
+    if spec.reflectance_norm == "stored" or not keep.any():
+        return refl
+    lo, hi = float(refl[keep].min()), float(refl[keep].max())
+    if not hi > lo:  # one value (or one point): min-max is undefined; every point gets 0
+        return np.zeros_like(refl)
+    return (refl - lo) / (hi - lo)
 
 
 def points_to_depth_reflectance(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error"):
@@ -285,17 +320,20 @@ def points_to_depth_reflectance(points, spec: SpecLike = ImageSpec(), *, nonfini
 
     Returns:
       depth: (H, W) float32 metres, distance from the projection centre, 0 = no point.
-      reflectance: (H, W) float32 in [0, 1], 0 where there is no point.
+      reflectance: (H, W) float32 in [0, 1], 0 where there is no point; as stored, or min-max
+        normalised over the kept points (``reflectance_norm="minmax"``: the smallest kept
+        reflectance maps to 0, the largest to 1; all 0 if they are equal).
 
     Raises:
-      ValueError: wrong shape or dtype, NaN/inf (with nonfinite="error"), reflectance outside [0, 1].
+      ValueError: wrong shape or dtype, NaN/inf (with nonfinite="error"), reflectance outside
+        [0, 1] (with ``reflectance_norm="stored"``).
     """
-    index, dist, pts = _winners(points, spec, nonfinite)
+    index, dist, pts, keep = _winners(points, spec, nonfinite)
     hit = index >= 0
     depth = np.zeros(index.shape, dtype=np.float32)
     refl = np.zeros(index.shape, dtype=np.float32)
     depth[hit] = dist[index[hit]]
-    refl[hit] = pts[index[hit], 3]
+    refl[hit] = _normalised_reflectance(pts[:, 3], keep, as_image_spec(spec))[index[hit]]
     return depth, refl
 
 

@@ -10,6 +10,14 @@ noise estimate by `diffusion.eps_from_output` (ε- or v-prediction).
 
 Shapes: images are NHWC (B, H, W, C) float32 in the normalised range [-1, 1]
 (see `lidarup_jax.projection.normalize`); masks are (B, H, W) with 1 = generate.
+
+Noise: by default every draw comes from the per-sample keys (`per_sample_keys`). Both jitted
+samplers also take ``noises=``, an array holding every standard-normal draw in the order the
+authors' code draws them, which replaces the keys (for parity checks against recorded runs,
+or for a caller's own random numbers); ``None`` (the default) is an empty pytree, so the
+default path compiles exactly as without the option. ``return_trajectory=True`` also returns
+the state after every step. ``config.diffusion.clamp_output`` (default True, as the authors'
+scripts) clamps the final sample to [-1, 1]; known pixels kept exactly are never touched by it.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ __all__ = [
     "inpaint",
     "repaint",
     "repaint_schedule",
+    "repaint_draw_index",
     "sample_inpaint",
     "sample_repaint",
     "validate_image",
@@ -111,17 +120,35 @@ def _validate_steps(steps):
 # --------------------------------------------------------------------------------------------
 
 
-@partial(jax.jit, static_argnames=("steps",))
-def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int):
+def _check_noises(noises, shape, what: str):
+    """`noises` as float32 of exactly `shape` (a ValueError naming the expected layout if not)."""
+    noises = jnp.asarray(noises)
+    if tuple(noises.shape) != tuple(shape):
+        raise ValueError(f"noises: expected shape {tuple(shape)} ({what}), got {tuple(noises.shape)}")
+    if not jnp.issubdtype(noises.dtype, jnp.floating):
+        raise ValueError(f"noises: expected a float array, got dtype {noises.dtype}")
+    return noises.astype(jnp.float32)
+
+
+@partial(jax.jit, static_argnames=("steps", "return_trajectory"))
+def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, noises=None, return_trajectory: bool = False):
     """Jitted conditional reverse diffusion with in-loop mask blending.
 
     Args:
       params: the model bundle.
       x_known: (B, H, W, C) known image (values under mask = 1 are ignored).
       mask: (B, H, W) float/bool, 1 where pixels are generated.
-      keys: (B,) per-sample PRNG keys (see `per_sample_keys`); steps: reverse steps (static).
+      keys: (B,) per-sample PRNG keys (see `per_sample_keys`); unused (may be None) when
+        `noises` is given.
+      steps: reverse steps (static).
+      noises: optional (steps + 1, B, H, W, C) standard-normal draws replacing the keys:
+        ``noises[0]`` is the initial x_1 (used on the generated pixels) and ``noises[k + 1]``
+        the noise of step k (t_k -> t_{k+1}), the order of the authors' `conditional_sample`.
+      return_trajectory: also return the chain after every step (static; off by default).
     Returns:
-      (B, H, W, C) float32 sample; pixels with mask = 0 equal x_known exactly.
+      (B, H, W, C) float32 sample; pixels with mask = 0 equal x_known exactly. With
+      `return_trajectory`, a pair (sample, trajectory) where trajectory (steps, B, H, W, C) is x
+      after each step's blend, before the final clamp (for a residual model: image − prior).
     """
     cfg = params.config.diffusion
     step_fn = diffusion.reverse_step(cfg)
@@ -135,20 +162,38 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int):
     else:  # residual model: the chain runs on image - prior, which is 0 on known pixels
         target_known = jnp.zeros_like(x_known)
         clip = (-1.0 - prior, 1.0 - prior) if cfg.clip_x0 else False
-    x = jnp.where(generate, _noise(keys, 0, shape), target_known)
+    if noises is None:  # the default: draw k comes from fold_in(keys[b], k)
+        first = _noise(keys, 0, shape)
+
+        def draw(counter):
+            return _noise(keys, counter, shape)
+
+    else:
+        noises = _check_noises(noises, (steps + 1,) + tuple(x_known.shape), "steps + 1 draws: initial, then one per step")
+        first = noises[0]
+
+        def draw(noise):
+            return noise
+
+    x = jnp.where(generate, first, target_known)
     coord_term = precompute_coord_term(params)  # loop-invariant: computed once, outside the scan
 
     def body(x, inputs):
-        logsnr_t, logsnr_s, counter = inputs
+        logsnr_t, logsnr_s, step_noise = inputs
         out = denoise_cached(params, coord_term, x, jnp.full((batch,), logsnr_t), prior=prior)
         eps = diffusion.eps_from_output(out, x, logsnr_t, cfg.prediction)
-        x = step_fn(x, eps, logsnr_t, logsnr_s, _noise(keys, counter, shape), clip)
-        return jnp.where(generate, x, target_known), None
+        x = step_fn(x, eps, logsnr_t, logsnr_s, draw(step_noise), clip)
+        x = jnp.where(generate, x, target_known)
+        return x, (x if return_trajectory else None)
 
-    x, _ = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jnp.arange(1, steps + 1)))
+    # the per-step input is step k's key counter or its recorded draw (traced last, as before the seam)
+    x, trajectory = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jnp.arange(1, steps + 1) if noises is None else noises[1:]))
     if prior is not None:
-        x = jnp.where(generate, jnp.clip(prior + x, -1.0, 1.0), x_known)
-    return x
+        image = prior + x
+        x = jnp.where(generate, jnp.clip(image, -1.0, 1.0) if cfg.clamp_output else image, x_known)
+    elif cfg.clamp_output:
+        x = jnp.where(generate, jnp.clip(x, -1.0, 1.0), x_known)
+    return (x, trajectory) if return_trajectory else x
 
 
 def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
@@ -255,13 +300,55 @@ def repaint_schedule(steps: int = 32, resamples: int = 10, jump: int = 1):
     return t[:-1].astype(np.float32), t[1:].astype(np.float32)
 
 
-@partial(jax.jit, static_argnames=("steps", "resamples", "jump"))
-def sample_repaint(params: ModelParams, x_known, mask, keys, *, steps: int, resamples: int, jump: int):
+def repaint_draw_index(steps: int = 32, resamples: int = 10, jump: int = 1):
+    """Where each transition of `repaint_schedule` takes its noise in a flat list of draws.
+
+    The order is R2DM's `repaint` loop's (checked for jump = 1): draw 0 is the initial x_1;
+    then, transition by transition, a reverse (network) step draws the known part's noise
+    q(x_s | x_0) and then the ancestral step's noise, and a forward re-noising step draws one.
+    There are 1 + 2 · (reverse steps) + (forward steps) draws in all (1 + 622 + 279 = 902
+    for 32 × 10).
+
+    Returns:
+      (step_index, known_index): int32 arrays, one entry per transition; ``known_index`` is -1
+      for forward steps, which draw only one.
+    """
+    t_from, t_to = repaint_schedule(steps, resamples, jump)
+    step_index = np.zeros(t_from.shape, np.int32)
+    known_index = np.full(t_from.shape, -1, np.int32)
+    n = 1
+    for i, down in enumerate(t_to < t_from):
+        if down:
+            known_index[i], step_index[i] = n, n + 1
+            n += 2
+        else:
+            step_index[i] = n
+            n += 1
+    return step_index, known_index
+
+
+@partial(jax.jit, static_argnames=("steps", "resamples", "jump", "exact_known", "return_trajectory"))
+def sample_repaint(
+    params: ModelParams, x_known, mask, keys, *, steps: int, resamples: int, jump: int,
+    noises=None, exact_known: bool = True, return_trajectory: bool = False,
+):
     """Jitted RePaint: unconditional reverse steps with the known part re-noised to the current
     level, plus forward re-noising jumps; one `lax.scan` over all transitions.
 
-    Args/returns as `sample_inpaint`; the known pixels of the result equal x_known exactly
-    (the last level's tiny noise on them is replaced by the clean values).
+    Args:
+      params, x_known, mask, keys: as `sample_inpaint` (mask: 1 = generate, the opposite of
+        R2DM's `repaint`, whose mask is 1 on known pixels).
+      steps, resamples, jump: the schedule (`repaint_schedule`; static).
+      noises: optional (D, B, H, W, C) standard-normal draws replacing the keys, in R2DM's
+        order (see `repaint_draw_index`; D = 1 + 2 · reverse steps + forward steps).
+      exact_known: True (default): the known pixels of the result equal x_known exactly.
+        False: return them as R2DM does, noised to the last level (logsnr_max, so about
+        x_known + 5.5e-4 · noise) and, like everything else, clamped if clamp_output.
+      return_trajectory: also return x after every transition (static; off by default).
+    Returns:
+      (B, H, W, C) float32, or with `return_trajectory` a pair (sample, trajectory) whose
+      trajectory (T, B, H, W, C) holds x after each of the T transitions of `repaint_schedule`
+      before the final clamp; its entries where t_to < t_from are R2DM's ``return_all[1:]``.
     """
     cfg = params.config.diffusion
     t_from, t_to = repaint_schedule(steps, resamples, jump)
@@ -271,43 +358,77 @@ def sample_repaint(params: ModelParams, x_known, mask, keys, *, steps: int, resa
     generate = mask[..., None] > 0.5
     batch = x_known.shape[0]
     shape = x_known.shape[1:]
-    x = _noise(keys, 0, shape)
+    n = t_from.shape[0]
+    if noises is None:  # the default: transition k draws fold_in(keys[b], 2k) and 2k + 1
+        x = _noise(keys, 0, shape)
+
+        def draw_step(counter):
+            return _noise(keys, 2 * counter, shape)
+
+        def draw_known(counter):
+            return _noise(keys, 2 * counter + 1, shape)
+
+    else:
+        step_index, known_index = repaint_draw_index(steps, resamples, jump)
+        total = 1 + int(np.sum(t_to < t_from)) * 2 + int(np.sum(t_to > t_from))
+        noises = _check_noises(noises, (total,) + tuple(x_known.shape), "R2DM's draw order, see repaint_draw_index")
+        x = noises[0]
+
+        def draw_step(index):
+            return noises[index[0]]
+
+        def draw_known(index):
+            return noises[index[1]]
+
     coord_term = precompute_coord_term(params)
 
-    def down(x, lam_t, lam_s, counter):
+    def down(x, lam_t, lam_s, source):
         out = denoise_cached(params, coord_term, x, jnp.full((batch,), lam_t))
         eps = diffusion.eps_from_output(out, x, lam_t, cfg.prediction)
-        x_unknown = diffusion.ancestral_step(x, eps, lam_t, lam_s, _noise(keys, 2 * counter, shape), cfg.clip_x0)
-        x_known_s = diffusion.q_sample(x_known, lam_s, _noise(keys, 2 * counter + 1, shape))
+        x_unknown = diffusion.ancestral_step(x, eps, lam_t, lam_s, draw_step(source), cfg.clip_x0)
+        x_known_s = diffusion.q_sample(x_known, lam_s, draw_known(source))
         return jnp.where(generate, x_unknown, x_known_s)
 
-    def up(x, lam_s, lam_t, counter):
-        return diffusion.q_sample_from(x, lam_s, lam_t, _noise(keys, 2 * counter, shape))
+    def up(x, lam_s, lam_t, source):
+        return diffusion.q_sample_from(x, lam_s, lam_t, draw_step(source))
 
     def body(x, inputs):
-        lam_a, lam_b, down_flag, counter = inputs
-        x = jax.lax.cond(down_flag, down, up, x, lam_a, lam_b, counter)
-        return x, None
+        lam_a, lam_b, down_flag, source = inputs
+        x = jax.lax.cond(down_flag, down, up, x, lam_a, lam_b, source)
+        return x, (x if return_trajectory else None)
 
-    n = t_from.shape[0]
-    x, _ = jax.lax.scan(body, x, (lam_from, lam_to, is_down, jnp.arange(1, n + 1)))
-    return jnp.where(generate, x, x_known)
+    if noises is None:
+        sources = jnp.arange(1, n + 1)
+    else:
+        sources = (jnp.asarray(step_index), jnp.asarray(np.maximum(known_index, 0)))
+    x, trajectory = jax.lax.scan(body, x, (lam_from, lam_to, is_down, sources))
+    if cfg.clamp_output:
+        x = jnp.clip(x, -1.0, 1.0)
+    if exact_known:
+        x = jnp.where(generate, x, x_known)
+    return (x, trajectory) if return_trajectory else x
 
 
-def repaint(params: ModelParams, sparse_img, steps: int = 32, resamples: int = 10, jump: int = 1, *, key=None, ratio=None):
+def repaint(
+    params: ModelParams, sparse_img, steps: int = 32, resamples: int = 10, jump: int = 1, *, key=None, ratio=None,
+    exact_known: bool = True,
+):
     """R2DM-style upsampling with an unconditional model and RePaint.
 
     Args:
       params: an unconditional model bundle (config "r2dm" or a converted R2DM checkpoint).
       sparse_img: (H/r, W, 2) or (B, H/r, W, 2) normalised sparse scan, as for `upsample`.
       steps, resamples, jump: RePaint schedule (R2DM: 32, 10, 1 -> 311 network evaluations).
+      exact_known: keep the known rows exactly (default); False returns them as R2DM does,
+        noised to the last level (about ±2e-3 off the input).
     Returns:
-      (H, W, 2) or (B, H, W, 2) with the known rows equal to the input exactly.
+      (H, W, 2) or (B, H, W, 2) with the known rows equal to the input exactly (by default).
     """
     steps = _validate_steps(steps)
     dense, mask, single, _ = _dense_from_sparse(params, sparse_img, ratio)
     out = sample_repaint(
-        params, dense, mask, per_sample_keys(key, dense.shape[0]), steps=steps, resamples=_validate_steps(resamples), jump=_validate_steps(jump)
+        params, dense, mask, per_sample_keys(key, dense.shape[0]), steps=steps, resamples=_validate_steps(resamples),
+        jump=_validate_steps(jump), exact_known=bool(exact_known),
     )
     return out[0] if single else out
 

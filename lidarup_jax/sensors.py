@@ -28,6 +28,14 @@ Presets (`get_sensor(name)`, names in `SENSOR_NAMES`):
   span (+20.95° .. -21.82°), no azimuth offsets. Real units differ per serial number: build
   your own with `Sensor.from_beam_table(...)` from the sensor's metadata.
 
+* ``"vlp32c"``: Velodyne VLP-32C (CADC, Argoverse): the manual's 32 non-uniform laser
+  elevations, +15° .. -25° (0.333° apart around the horizon), 200 m. Every point beyond 10 m of
+  the CADC scans in tests/fixtures lies within 0.1° of one of them.
+* ``"os0-32"``, ``"os0-64"``, ``"os0-128"``, ``"os2-32"``, ``"os2-64"``, ``"os2-128"``: Ouster
+  OS0 / OS2, *nominal*: beams evenly spaced over the datasheet's vertical field of view (OS0
+  90°, OS2 22.5°). Real units differ per serial number: `sensor_from_ouster_metadata(json)`
+  builds the Sensor from the unit's own ``beam_altitude_angles``.
+
 Sparse sensors: `thin_to_sparse(img, r)` keeps beams 0, r, 2r, ... of an image; `sparse_spec` /
 `sparse_sensor` give the matching geometry, so ``image_to_points(thin_to_sparse(img, r),
 sparse_sensor(s, r))`` returns the points of the kept beams.
@@ -55,6 +63,9 @@ __all__ = [
     "thin_to_sparse",
     "OS1_128_BEAM_ALTITUDES_DEG",
     "OS1_128_BEAM_AZIMUTHS_DEG",
+    "VLP32C_BEAM_ELEVATIONS_DEG",
+    "OUSTER_VERTICAL_FOV_DEG",
+    "sensor_from_ouster_metadata",
 ]
 
 
@@ -267,17 +278,147 @@ def _os1_64() -> Sensor:
     )
 
 
+# Velodyne VLP-32C laser elevations [deg], top first: the VLP-32C user manual's vertical-angle
+# table (laser IDs in firing order: -25, -1, -1.667, -15.639, -11.31, 0, ...), sorted; identical
+# to velodyne_decoder 3.1's bundled VLP-32C.yml (converted from Kitware LidarView's calibration).
+# Non-uniform: 0.333 deg apart around the horizon, 15 + 25 deg spread overall.
+VLP32C_BEAM_ELEVATIONS_DEG = (
+    15.0, 10.333, 7.0, 4.667, 3.333, 2.333, 1.667, 1.333, 1.0, 0.667, 0.333, 0.0, -0.333, -0.667, -1.0,
+    -1.333, -1.667, -2.0, -2.333, -2.667, -3.0, -3.333, -3.667, -4.0, -4.667, -5.333, -6.148, -7.254,
+    -8.843, -11.31, -15.639, -25.0,
+)
+# Ouster vertical fields of view [deg] of the "uniform" beam configuration (Ouster OS0 / OS1 / OS2
+# datasheets, rev 6/7: OS0 90 deg (+45..-45), OS1 45 deg, OS2 22.5 deg (+11.25..-11.25)); beams
+# evenly spaced from the top to the bottom edge. Nominal: each unit's measured
+# beam_altitude_angles differ by up to a few tenths of a degree (the OS1-128 unit of the test
+# data spans +20.95..-21.82): prefer `sensor_from_ouster_metadata` when the sensor's json exists.
+OUSTER_VERTICAL_FOV_DEG = {"os0": 90.0, "os1": 45.0, "os2": 22.5}
+_OUSTER_MAX_RANGE_M = {"os0": 75.0, "os1": 120.0, "os2": 240.0}  # 80 % reflective targets, datasheets
+
+
+def _vlp32c() -> Sensor:
+    return Sensor.from_beam_table(
+        "vlp32c",
+        VLP32C_BEAM_ELEVATIONS_DEG,
+        width=1024,
+        min_depth=1.45,
+        max_depth=200.0,
+        mount_height_m=1.73,
+        horizontal_resolution_deg=0.2,
+        description="Velodyne VLP-32C: 32 non-uniform beams +15..-25 deg (manual's laser table); 200 m",
+    )
+
+
+def _ouster_nominal(family: str, beams: int):
+    def make() -> Sensor:
+        half = 0.5 * OUSTER_VERTICAL_FOV_DEG[family]
+        return Sensor.from_beam_table(
+            f"{family}-{beams}",
+            np.linspace(half, -half, beams),
+            width=1024,
+            min_depth=0.5 if family == "os0" else 1.45,
+            max_depth=_OUSTER_MAX_RANGE_M[family],
+            mount_height_m=1.73,
+            horizontal_resolution_deg=360.0 / 1024,
+            origin_m=_OUSTER_ORIGIN,
+            description=(f"Ouster {family.upper()}-{beams}, nominal: {beams} uniform beams over the datasheet's "
+                         f"{2 * half:g} deg; use your unit's metadata (--meta)"),
+        )
+
+    return make
+
+
+def sensor_from_ouster_metadata(meta, *, name: Optional[str] = None, width: Optional[int] = None,
+                                min_depth: float = 0.5, max_depth: Optional[float] = None) -> Sensor:
+    """The Sensor of one Ouster unit from its metadata (the json the sensor or ouster-sdk writes).
+
+    Args:
+      meta: path to the json, its text, or the parsed dict. Reads ``beam_altitude_angles`` (and
+        ``beam_azimuth_angles``, kept only for the record: points are projected by their true
+        azimuth, Ouster's destaggered layout), ``data_format.columns_per_frame`` (or
+        ``lidar_mode`` "1024x10"), ``prod_line`` and ``lidar_to_sensor_transform`` (its z
+        translation, mm, is the optical centre's height in the sensor frame). Both the flat
+        layout (firmware 2.x) and the nested one (``beam_intrinsics`` / ``lidar_data_format`` /
+        ``calibration_status``, firmware 3.x) are understood.
+      name: Sensor name (default: the product line, e.g. "os-1-128").
+      width: image columns (default: columns_per_frame).
+      min_depth, max_depth: kept range [m] (max default: 75 / 120 / 240 m for OS0 / OS1 / OS2).
+
+    Raises:
+      ValueError: not Ouster metadata (naming the missing key) or bad beam tables.
+    """
+    import json
+    from pathlib import Path
+
+    what = "Ouster metadata"
+    if isinstance(meta, (str, Path)) and not str(meta).lstrip().startswith("{"):
+        what = f"Ouster metadata {meta}"
+        try:
+            meta = Path(meta).read_text()
+        except OSError as exc:
+            raise ValueError(f"{what}: cannot be read ({exc.strerror or exc})") from None
+    if isinstance(meta, str):
+        try:
+            meta = json.loads(meta)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{what}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{what}: expected a JSON object")
+    intr = meta.get("beam_intrinsics", meta)
+    fmt = meta.get("lidar_data_format", meta.get("data_format", {})) or {}
+    info = meta.get("sensor_info", meta)
+    if "beam_altitude_angles" not in intr:
+        raise ValueError(f"{what}: no beam_altitude_angles (is this an Ouster sensor's json?)")
+    alt = np.asarray(intr["beam_altitude_angles"], np.float64)
+    rows = fmt.get("pixels_per_column")
+    if rows is not None and int(rows) != alt.size:
+        raise ValueError(f"{what}: {alt.size} beam_altitude_angles but pixels_per_column = {rows}")
+    if width is None:
+        width = fmt.get("columns_per_frame")
+        if width is None:
+            mode = str(meta.get("config_params", meta).get("lidar_mode", ""))
+            if "x" not in mode:
+                raise ValueError(f"{what}: neither data_format.columns_per_frame nor lidar_mode gives the width")
+            width = int(mode.split("x")[0])
+    prod = str(info.get("prod_line", "ouster")).strip() or "ouster"
+    family = prod.lower().replace("-", "")[:3]
+    if max_depth is None:
+        max_depth = _OUSTER_MAX_RANGE_M.get(family, 120.0)
+    tf = intr.get("lidar_to_sensor_transform", meta.get("lidar_to_sensor_transform"))
+    z_mm = float(np.asarray(tf, np.float64).reshape(4, 4)[2, 3]) if tf is not None else 0.0
+    return Sensor.from_beam_table(
+        name or prod.lower(),
+        alt,
+        width=int(width),
+        min_depth=float(min_depth),
+        max_depth=float(max_depth),
+        mount_height_m=1.73,
+        horizontal_resolution_deg=360.0 / int(width),
+        origin_m=(0.0, 0.0, z_mm / 1000.0),
+        description=f"{prod} (serial {info.get('prod_sn', '?')}): beam_altitude_angles of its metadata",
+    )
+
+
 _PRESETS = {
     "hdl64e": _hdl64e,
     "hdl32e": _hdl32e,
     "vlp16": _vlp16,
+    "vlp32c": _vlp32c,
     "os1-64": _os1_64,
     "os1-128": _os1_128,
+    "os0-32": _ouster_nominal("os0", 32),
+    "os0-64": _ouster_nominal("os0", 64),
+    "os0-128": _ouster_nominal("os0", 128),
+    "os2-32": _ouster_nominal("os2", 32),
+    "os2-64": _ouster_nominal("os2", 64),
+    "os2-128": _ouster_nominal("os2", 128),
 }
 SENSOR_NAMES = tuple(_PRESETS)
 DEFAULT_SENSOR = "hdl64e"
 _ALIASES = {"hdl-64e": "hdl64e", "hdl-32e": "hdl32e", "vlp-16": "vlp16", "os1_64": "os1-64", "os1_128": "os1-128",
-            "os-1-64": "os1-64", "os-1-128": "os1-128"}
+            "os-1-64": "os1-64", "os-1-128": "os1-128", "vlp-32c": "vlp32c"}
+_ALIASES.update({f"os-{f}-{n}": f"os{f}-{n}" for f in "02" for n in (32, 64, 128)})
+_ALIASES.update({f"os{f}_{n}": f"os{f}-{n}" for f in "02" for n in (32, 64, 128)})
 
 
 @functools.lru_cache(maxsize=None)

@@ -4,8 +4,10 @@ Structure (SPEC.md, "Network: R2DM Efficient U-Net"); with L levels, C_0 = base_
 C_k = base_channels * channel_multipliers[k-1]:
 
     x (B,H,W,D) ++ fourier(coords) ──in_conv──> C_0
-    down_0 .. down_{L-1}:  [conv3x3 C_{k}→C_{k+1}, FIR↓2 (k > 0)] → N res blocks → [attention]
-    up_{L-1} .. up_0:      N res blocks (first maps in→out) → [attention] → [FIR↑2, conv3x3] (k > 0)
+    down_0 .. down_{L-1}:  [conv3x3 C_{k}→C_{k+1}, FIR↓2 (k > 0)] → N_k res blocks → [attention]
+    up_{L-1} .. up_0:      N_k res blocks (first maps in→out) → [attention] → [FIR↑2, conv3x3] (k > 0)
+                           N_k = ``ModelConfig.blocks_per_level[k]`` (R2DM: the same count for a
+                           level's down and up block)
                            input of up_k (k < L-1) is [upsampled path, skip from down_k]
     out_conv (zero-init) → eps (B,H,W,D)
 
@@ -406,10 +408,11 @@ class InConv(nn.Module):
 
 
 class Block(nn.Module):
-    """One U-Net level: [conv3x3 + FIR down] → N res blocks → [attention] → [FIR up + conv3x3]."""
+    """One U-Net level: [conv3x3 + FIR down] → ``num_blocks`` res blocks → [attention] → [FIR up + conv3x3]."""
 
     features: int
     cfg: ModelConfig
+    num_blocks: int = 1
     down: bool = False
     up: bool = False
     attention: bool = False
@@ -421,7 +424,7 @@ class Block(nn.Module):
         if self.down:
             h = Conv(self.features, 3, circular=circ, dtype=dt, name="down_conv")(h)
             h = fir_downsample(h, circ)
-        for i in range(cfg.num_res_blocks):
+        for i in range(self.num_blocks):
             h = ResBlock(self.features, cfg, name=f"res_{i}")(h, temb)
         if self.attention:
             h = SelfAttention(cfg, name="attn")(h)
@@ -475,17 +478,18 @@ class EfficientUNet(nn.Module):
         dt = _dtype(cfg)
         ch = level_channels(cfg)
         levels = cfg.num_levels
-        temb_ch = 4 * cfg.base_channels
+        temb_ch = cfg.time_embedding_channels
+        blocks = cfg.blocks_per_level
         self.time_mlp_in = Dense(temb_ch)
         self.time_mlp_out = Dense(temb_ch)
         cin = cfg.input_channels + self.num_coord_channels
         self.in_conv = InConv(ch[0], cin, cfg.input_channels, cfg.circular_padding, dt)
         self.down = [
-            Block(ch[k + 1], cfg, down=k > 0, attention=cfg.attention_levels[k])
+            Block(ch[k + 1], cfg, blocks[k], down=k > 0, attention=cfg.attention_levels[k])
             for k in range(levels)
         ]
         self.up = [
-            Block(ch[k], cfg, up=k > 0, attention=cfg.attention_levels[k]) for k in range(levels)
+            Block(ch[k], cfg, blocks[k], up=k > 0, attention=cfg.attention_levels[k]) for k in range(levels)
         ]
         self.out_conv = Conv(cfg.data_channels, 3, zero_init=True, circular=cfg.circular_padding, dtype=dt)
 

@@ -88,3 +88,22 @@ def test_resume_rejects_other_config(tmp_path):
     other = training.init_train_state(micro_config("d"), jax.random.key(0))
     with TrainCheckpointer(tmp_path / "ckpt") as ck, pytest.raises(CheckpointError, match="different masks settings"):
         ck.restore_latest(other)
+
+
+def test_restore_params_reads_a_training_work_directory(tmp_path):
+    """README: `restore_params` reads a training work directory (runs/NAME), not only its checkpoints/."""
+    from lidarup_jax.checkpoint import TRAIN_SUBDIR, locate_checkpoint, read_meta
+
+    cfg = micro_config("c")
+    state = training.init_train_state(cfg, jax.random.key(0))
+    workdir = tmp_path / "runs" / "micro"
+    with TrainCheckpointer(workdir / TRAIN_SUBDIR, keep=2) as ck:
+        ck.save(state)
+    assert locate_checkpoint(workdir) == workdir / TRAIN_SUBDIR
+    from_workdir = restore_params(workdir)
+    from_checkpoints = restore_params(workdir / TRAIN_SUBDIR)
+    for a, b in zip(_leaves(from_workdir.weights), _leaves(from_checkpoints.weights)):
+        np.testing.assert_array_equal(a, b)
+    assert read_meta(workdir)["step"] == 0
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        restore_params(tmp_path / "runs")  # neither a checkpoint nor a work directory

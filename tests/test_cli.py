@@ -75,67 +75,7 @@ def no_temp_files(folder: Path):
 # ------------------------------------------------------------------------------ geometry
 
 
-def test_dense_grid_interleaves_the_real_beams():
-    s = get_sensor("hdl32e")
-    for r in (2, 3):
-        d = cli.dense_sensor(s, r)
-        table, beams = elevation_table_deg(d), elevation_table_deg(s)
-        assert d.image_spec.height == 32 * r
-        np.testing.assert_allclose(table[::r], beams, atol=1e-12)
-        # rows between two beams lie strictly between them, evenly spaced
-        assert np.all(np.diff(table) < 0)
-        np.testing.assert_allclose(np.diff(table), (beams[1] - beams[0]) / r, atol=1e-9)
-        # the inverse of sensors.sparse_sensor
-        np.testing.assert_allclose(elevation_table_deg(sparse_sensor(d, r)), beams, atol=1e-12)
-    lin = get_sensor("hdl64e")
-    d = cli.dense_sensor(lin, 2)
-    np.testing.assert_allclose(elevation_table_deg(d)[::2], elevation_table_deg(lin), atol=1e-12)
-
-
-def test_plan_geometry_auto_mode_and_ratio(ckpt):
-    from lidarup_jax.checkpoint import restore_params
-
-    config = restore_params(ckpt).config
-    g = cli.plan_geometry(config, get_sensor("hdl32e"))
-    assert (g.mode, g.ratio, g.height) == ("sparse", 2, 64)
-    assert g.dense.image_spec.width == 64  # columns come from the model
-    g = cli.plan_geometry(config, get_sensor("vlp16"))
-    assert (g.mode, g.ratio) == ("sparse", 4)
-    g = cli.plan_geometry(config, get_sensor("hdl64e"))
-    assert (g.mode, g.ratio) == ("thin", config.eval_ratio)
-    with pytest.raises(cli.CLIError, match="--ratio 2"):
-        cli.plan_geometry(config, get_sensor("hdl32e"), "sparse", 4)
-    with pytest.raises(cli.CLIError, match="--mode sparse --ratio 2"):
-        cli.plan_geometry(config, get_sensor("hdl32e"), "thin", 2)
-
-
-def test_model_coords_replaced_only_for_a_foreign_grid(ckpt):
-    from lidarup_jax.checkpoint import restore_params
-    from lidarup_jax.projection import ray_angles
-
-    params = restore_params(ckpt)
-    same = cli.plan_geometry(params.config, get_sensor("hdl64e"))
-    coords, replaced = cli.model_coords(params, same.dense)
-    assert not replaced and coords is params.coords
-    other = cli.plan_geometry(params.config, get_sensor("hdl32e"))
-    coords, replaced = cli.model_coords(params, other.dense)
-    assert replaced
-    np.testing.assert_allclose(np.asarray(coords), ray_angles(other.dense))
-    assert params.replace(coords=coords).config == params.config
-
-
-def test_aggregate_samples_majority_mean_and_std():
-    from lidarup_jax.projection import normalize
-
-    spec = ImageSpec(height=1, width=3)
-    depth = np.array([[[10.0, 5.0, 7.0]], [[12.0, 0.0, 0.0]], [[0.0, 0.0, 9.0]]])  # 3 samples, 0 = no return
-    samples = normalize(depth, np.full_like(depth, 0.5), spec)
-    d, r, valid, std = cli.aggregate_samples(samples, spec)
-    assert valid.tolist() == [[True, False, True]]  # pixel 1 has a return in only 1 of 3 samples
-    np.testing.assert_allclose(d[0, [0, 2]], [11.0, 8.0], rtol=1e-5)
-    np.testing.assert_allclose(std[0, [0, 2]], [1.0, 1.0], rtol=1e-4)
-    np.testing.assert_allclose(r[0, [0, 2]], 0.5, atol=1e-6)
-    assert d[0, 1] == 0 and std[0, 1] == 0
+# The geometry planning and per-scan numerics are tested in tests/test_cloud.py.
 
 
 # ------------------------------------------------------------------------------ upsample
@@ -300,7 +240,9 @@ def test_errors_are_one_line_exit_2_and_write_nothing(ckpt, tmp_path, capsys, ex
 
 
 def test_missing_default_model_is_a_clear_error(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(cli, "_assets_root", lambda: tmp_path)
+    from lidarup_jax import checkpoint
+
+    monkeypatch.setattr(checkpoint, "_assets_root", lambda: tmp_path)
     with pytest.raises(FileNotFoundError, match="--checkpoint"):
         cli.default_checkpoint_path()
     rc, _, err = run(capsys, "upsample", KITTI[0], "-o", tmp_path / "out")

@@ -70,3 +70,27 @@ def test_json_config_files(tmp_path):
         load_config(str(tmp_path / "bad.json"))
     with pytest.raises(ValueError, match="missing.json"):
         load_config(str(tmp_path / "missing.json"))
+
+
+def test_per_level_residual_blocks():
+    m = ModelConfig(num_res_blocks=(1, 2, 1, 2))
+    assert m.blocks_per_level == (1, 2, 1, 2) and ModelConfig().blocks_per_level == (3, 3, 3, 3)
+    assert ModelConfig(num_res_blocks=[1, 2, 1, 2]) == m  # a list (e.g. from JSON) becomes a tuple
+    hash(ModelConfig(num_res_blocks=[1, 2, 1, 2]))
+    cfg = Config(model=m)
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    with pytest.raises(ValueError, match=r"num_res_blocks \(1, 2\) needs one entry per level \(4 levels\)"):
+        ModelConfig(num_res_blocks=(1, 2))
+    for bad in (0, (1, 0, 1, 1), 1.5, True):
+        with pytest.raises(ValueError, match="num_res_blocks"):
+            ModelConfig(num_res_blocks=bad)
+
+
+def test_architecture_divisibility_is_checked():
+    with pytest.raises(ValueError, match="num_heads 3 must divide the attention widths 512 and 256"):
+        ModelConfig(num_heads=3)
+    with pytest.raises(ValueError, match=r"channels \[12, 12, 24, 48, 96\] must be divisible by num_groups 8"):
+        ModelConfig(base_channels=12)
+    with pytest.raises(ValueError, match="temb_channels"):
+        ModelConfig(temb_channels=0)
+    assert ModelConfig(base_channels=8, channel_multipliers=(1, 3, 5, 7), num_heads=1, num_groups=1).num_levels == 4

@@ -1,6 +1,9 @@
 """The model shipped in the package restores, upsamples a real KITTI scan out of the box, and
 beats bilinear interpolation by a wide margin on the real scans it did not train on."""
 
+import hashlib
+from pathlib import Path
+
 import jax
 import numpy as np
 
@@ -14,6 +17,26 @@ from lidarup_jax.projection import scan_to_image
 
 # Never used for training (docs/QUALITY.md): KITTI 00 frame 15 and SemanticKITTI 000720.
 HELD_OUT = (FIXTURES / "lidar" / "kitti_hdl64e" / "odometry00_000015.bin", FIXTURES / "lidar" / "semantickitti_hdl64e" / "000720.bin")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def test_shipped_model_never_trained_on_its_evaluation_scans():
+    """The checkpoint records the real files it trained on (path + SHA-256, experiments.export
+    --train-files); no scan these tests evaluate on is among them, by name or by content."""
+    meta = read_meta(default_checkpoint_path())
+    assert meta["config"]["train"]["ema_schedule"] == "constant"  # as it was trained (tiny's schedule)
+    files = meta["extra"]["training_files"]
+    names = {Path(f["path"]).name for f in files}
+    assert names == {f"odometry00_00000{i}.bin" for i in range(3)}  # KITTI odometry 00 frames 0-2
+    for f in files:  # the record is of these very files
+        assert _sha256(REPO / f["path"]) == f["sha256"], f["path"]
+    hashes = {f["sha256"] for f in files}
+    for held_out in HELD_OUT:
+        assert held_out.name not in names and _sha256(held_out) not in hashes, held_out
 
 
 def test_shipped_model_upsamples_a_real_scan():
@@ -22,8 +45,6 @@ def test_shipped_model_upsamples_a_real_scan():
     cfg = params.config
     assert cfg.name == "tiny" and (cfg.image.height, cfg.image.width) == (64, 1024)
     assert (cfg.model.prior, cfg.diffusion.prediction, cfg.diffusion.sampler) == ("column_fill", "v", "ddim")
-    note = read_meta(path)["extra"]["note"]
-    assert "synthetic" in note and "odometry 00 frames 0-2" in note and "held out" in note
     truth = scan_to_image(read_kitti_bin(HELD_OUT[0]), cfg.image)
     out = np.asarray(sampling.upsample(params, truth[::4], steps=4, key=jax.random.key(0)))
     np.testing.assert_array_equal(out[::4], truth[::4])

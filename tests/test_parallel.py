@@ -33,19 +33,39 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def test_sharded_upsample_matches_single_device():
+def _run_on_4_cpu_devices(script: str):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(REPO / "tests"), str(REPO)]))
-    res = subprocess.run([sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    res = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
 
 
-def test_batch_divisibility_error():
+def test_sharded_upsample_matches_single_device():
+    _run_on_4_cpu_devices(SCRIPT)
+
+
+DIVISIBILITY_SCRIPT = textwrap.dedent(
+    """
+    import jax, pytest
+    from lidarup_jax import parallel
     mesh = parallel.data_mesh()
-    parallel.check_batch_divisible(mesh.devices.size * 3, mesh)
-    if mesh.devices.size > 1:
-        with pytest.raises(ValueError, match="does not divide"):
-            parallel.check_batch_divisible(mesh.devices.size + 1, mesh)
+    assert mesh.devices.size == 4, jax.devices()
+    parallel.check_batch_divisible(12, mesh)
+    assert parallel.process_batch_size(8, mesh) == 8  # one process feeds the whole global batch
+    for bad in (1, 5, 6):
+        with pytest.raises(ValueError, match="global batch size %d does not divide over 4 devices" % bad):
+            parallel.check_batch_divisible(bad, mesh)
+    with pytest.raises(ValueError, match="does not divide"):
+        parallel.process_batch_size(6, mesh)
+    parallel.check_batch_divisible(5, parallel.data_mesh(jax.devices()[:1]))  # one device takes any batch
+    print("OK")
+    """
+)
+
+
+def test_batch_divisibility_error():
+    """Run on 4 (forced) CPU devices, so that a batch that does not divide really is refused."""
+    _run_on_4_cpu_devices(DIVISIBILITY_SCRIPT)
 
 
 def test_single_process_needs_no_distributed_runtime(monkeypatch):

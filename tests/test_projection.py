@@ -57,14 +57,57 @@ def test_kitti_round_trip_recovers_each_pixels_point(path):
     rec_az = np.arctan2(rec[:, 1], rec[:, 0])
     assert np.max(np.abs(rec_el - table[:, 0])) < 1e-5
     assert np.max(np.abs(np.angle(np.exp(1j * (rec_az - table[:, 1]))))) < 1e-5
-    # The original point lies inside the pixel's angular cell (table angle = upper edge).
+    # The original point lies inside the pixel's angular cell (table angle = upper edge), unless
+    # it lies above +3 deg / below -25 deg and was clamped into the top / bottom row (R2DM).
     cell_el, cell_az = np.deg2rad(SPEC.fov_deg / SPEC.height), 2 * np.pi / SPEC.width
-    d_el = table[:, 0] - np.arcsin(orig[:, 2] / d_orig)
+    orig_el = np.arcsin(orig[:, 2] / d_orig)
+    clamped = (orig_el > np.deg2rad(SPEC.elevation_top_deg)) | (orig_el <= np.deg2rad(SPEC.elevation_bottom_deg))
+    d_el = table[:, 0] - orig_el
     d_az = np.mod(table[:, 1] - np.arctan2(orig[:, 1], orig[:, 0]), 2 * np.pi)
     d_az = np.where(d_az > np.pi, d_az - 2 * np.pi, d_az)
     tol = 1e-6  # the float32 table's rounding
-    assert d_el.min() >= -tol and d_el.max() <= cell_el + tol
+    assert d_el[~clamped].min() >= -tol and d_el[~clamped].max() <= cell_el + tol
     assert d_az.min() >= -tol and d_az.max() <= cell_az + tol
+    np.testing.assert_array_equal(rows[clamped & (orig_el > 0)], 0)
+    np.testing.assert_array_equal(rows[clamped & (orig_el < 0)], SPEC.height - 1)
+    print(f"{path.name}: {clamped.sum()} pixels show a clamped point, max {np.degrees(-d_el.min()):.2f} deg above the top edge")
+
+
+@pytest.mark.parametrize("path", KITTI, ids=lambda p: p.stem)
+def test_kitti_projection_matches_r2dm_rule_and_drop_options(path):
+    """Default: R2DM's clamp + occlude rule; "drop"/"drop" is the rule of earlier versions."""
+    pts = kitti(path)
+    p = pts.astype(np.float64)
+    d = np.linalg.norm(p[:, :3], axis=1)
+    el = np.degrees(np.arcsin(p[:, 2] / d))
+    row = np.floor((1 - (el + 25.0) / 28.0) * 64)
+    col = np.floor(np.mod((-np.arctan2(p[:, 1], p[:, 0]) / np.pi + 1) / 2, 1) * 1024).astype(int) % 1024
+    in_range = (d >= 1.45) & (d <= 80.0)
+    in_fov = (row >= 0) & (row < 64)
+
+    def zbuffer(use, rows):
+        best = np.full(64 * 1024, np.inf)
+        np.minimum.at(best, rows[use].astype(int) * 1024 + col[use], d[use])
+        return best.reshape(64, 1024)
+
+    nearest = zbuffer(d > 0, np.clip(row, 0, 63))  # R2DM: every point, nearest wins, then the range mask
+    r2dm_depth = np.where((nearest >= 1.45) & (nearest <= 80.0), nearest, 0.0)
+    depth, _ = P.points_to_depth_reflectance(pts, SPEC)
+    np.testing.assert_allclose(depth, r2dm_depth, rtol=1e-6)
+    drop_spec = ImageSpec(out_of_fov="drop", out_of_range="drop")
+    old = zbuffer(in_range & in_fov, row)
+    depth_drop, _ = P.points_to_depth_reflectance(pts, drop_spec)
+    np.testing.assert_allclose(depth_drop, np.where(np.isfinite(old), old, 0.0), rtol=1e-6)
+    _, _, keep = P.pixel_indices(pts, SPEC)
+    np.testing.assert_array_equal(keep, in_range)
+    _, _, keep_drop = P.pixel_indices(pts, drop_spec)
+    np.testing.assert_array_equal(keep_drop, in_range & in_fov)
+    occluded = (np.isfinite(nearest) & (r2dm_depth == 0)).sum()
+    print(f"{path.name}: {(in_range & ~in_fov).sum()} of {len(pts)} in-range points outside +3..-25 deg "
+          f"({(el > 3).sum()} above, {(el <= -25).sum()} below); {(~in_range).sum()} out of range; valid pixels "
+          f"clamp+occlude {(depth > 0).sum()}, drop+drop {(depth_drop > 0).sum()}; {occluded} pixels emptied because "
+          f"their nearest point is out of range; {(depth != depth_drop).sum()} pixels differ")
+    assert 0 < (in_range & ~in_fov).sum() < 0.01 * len(pts)
 
 
 def test_kitti_every_kept_point_is_behind_its_pixels_point():
@@ -73,9 +116,12 @@ def test_kitti_every_kept_point_is_behind_its_pixels_point():
     depth, _ = P.points_to_depth_reflectance(pts, SPEC)
     d = np.linalg.norm(pts[:, :3].astype(np.float64), axis=1)
     assert np.all(depth[rows[keep], cols[keep]] <= d[keep].astype(np.float32))
-    # Dropped points are exactly those out of range or outside the +3..-25 degree rows.
+    # Dropped points are exactly those out of range (out-of-FOV points are clamped into rows) ...
+    np.testing.assert_array_equal(keep, (d >= 1.45) & (d <= 80.0))
+    # ... and with out_of_fov="drop" also those outside the +3..-25 degree rows.
     elev = np.degrees(np.arcsin(pts[:, 2] / d))
     in_rows = (elev <= 3.0) & (elev > -25.0)
+    _, _, keep = P.pixel_indices(pts, ImageSpec(out_of_fov="drop"))
     np.testing.assert_array_equal(keep, (d >= 1.45) & (d <= 80.0) & in_rows)
 
 
@@ -110,6 +156,62 @@ def test_range_limits_inclusive_and_normalised_values():
     v_min = 2 * np.log2(spec.min_depth + 1) / np.log2(spec.max_depth + 1) - 1
     np.testing.assert_allclose(v, [v_min, 1.0], atol=1e-6)
     assert v[0] > -1 and v[0] > P.validity_threshold(spec) > -1
+
+
+def test_near_point_occludes_by_default_and_is_dropped_on_request():
+    behind = point_at(-10.1, 20.1, 12.0, refl=0.7)
+    near = point_at(-10.1, 20.1, 1.0, refl=0.2)  # closer than min_depth, same pixel
+    far = point_at(-5.1, 20.1, 95.0, refl=0.2)  # beyond max_depth, alone in its pixel
+    pts = np.stack([behind, near, far])
+    depth, _ = P.points_to_depth_reflectance(pts, SPEC)
+    assert np.count_nonzero(depth) == 0  # R2DM: the nearest point decides, and it is out of range
+    assert np.all(P.point_index_image(pts, SPEC) == -1)
+    _, _, keep = P.pixel_indices(pts, SPEC)
+    np.testing.assert_array_equal(keep, [True, False, False])  # kept, but hidden
+    depth, refl = P.points_to_depth_reflectance(pts, ImageSpec(out_of_range="drop"))
+    assert np.count_nonzero(depth) == 1 and depth.max() == pytest.approx(12.0, rel=1e-6)
+    assert refl.max() == pytest.approx(0.7)
+    depth, _ = P.points_to_depth_reflectance(np.stack([near, behind]), SPEC)  # order does not matter
+    assert np.count_nonzero(depth) == 0
+
+
+def test_minmax_reflectance_spans_the_kept_points():
+    spec = ImageSpec(reflectance_norm="minmax")
+    pts = np.stack([
+        point_at(-1.1, 10.1, 10.0, refl=40.0),  # raw intensities are fine with minmax
+        point_at(-1.1, 30.1, 10.0, refl=100.0),
+        point_at(-1.1, 50.1, 10.0, refl=60.0),
+        point_at(-1.1, 70.1, 0.5, refl=0.0),  # out of range: not part of the min/max
+        point_at(-1.1, 90.1, 90.0, refl=255.0),
+    ])
+    depth, refl = P.points_to_depth_reflectance(pts, spec)
+    np.testing.assert_allclose(np.sort(refl[depth > 0]), [0.0, 1.0 / 3.0, 1.0], atol=1e-6)
+    img = P.scan_to_image(pts, spec)
+    np.testing.assert_allclose(np.sort(img[..., 1][img[..., 0] > -1]), [-1.0, -1.0 / 3.0, 1.0], atol=1e-6)
+    # a hidden (kept but occluded) point still counts
+    hidden = np.concatenate([pts[:3], point_at(-1.1, 10.1, 20.0, refl=0.0)[None]])
+    _, refl = P.points_to_depth_reflectance(hidden, spec)
+    np.testing.assert_allclose(np.sort(refl[refl > 0]), [0.4, 0.6, 1.0], atol=1e-6)
+    # degenerate scans: one value (or one point) gives 0 everywhere; no kept point gives an empty image
+    _, refl = P.points_to_depth_reflectance(pts[:1], spec)
+    assert refl.max() == 0.0
+    depth, refl = P.points_to_depth_reflectance(pts[3:4], spec)
+    assert depth.max() == 0.0 and refl.max() == 0.0
+    # "stored" (default) keeps the values and rejects raw intensities
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        P.points_to_depth_reflectance(pts, SPEC)
+    kitti_pts = kitti(KITTI[0])
+    _, r_stored = P.points_to_depth_reflectance(kitti_pts, SPEC)
+    depth, r_mm = P.points_to_depth_reflectance(kitti_pts, spec)
+    _, _, keep = P.pixel_indices(kitti_pts, spec)
+    lo, hi = kitti_pts[keep, 3].min(), kitti_pts[keep, 3].max()
+    np.testing.assert_allclose(r_mm[depth > 0], (r_stored[depth > 0] - lo) / (hi - lo), atol=1e-6)
+
+
+def test_image_spec_rejects_unknown_options():
+    for field in ("out_of_fov", "out_of_range", "reflectance_norm"):
+        with pytest.raises(ValueError, match=field):
+            ImageSpec(**{field: "sometimes"})
 
 
 def test_valid_point_with_zero_reflectance_is_still_valid():
@@ -176,8 +278,13 @@ def test_linear_rows_follow_spec_formula():
     rows, _, keep = P.pixel_indices(pts, spec)
     assert keep.all()
     np.testing.assert_array_equal(rows, np.floor((1 - (elev + 25.0) / 28.0) * 64).astype(int))
-    # above the top edge / below the bottom edge: dropped
-    _, _, keep = P.pixel_indices(np.stack([point_at(3.01, 0.0, 10.0), point_at(-25.01, 0.0, 10.0)]), spec)
+    # above the top edge / below the bottom edge: clamped into the first / last row (R2DM) ...
+    outside = np.stack([point_at(3.01, 0.0, 10.0), point_at(-25.01, 0.0, 10.0), point_at(80.0, 0.0, 10.0)])
+    rows, _, keep = P.pixel_indices(outside, spec)
+    assert keep.all()
+    np.testing.assert_array_equal(rows, [0, 63, 0])
+    # ... or dropped on request
+    _, _, keep = P.pixel_indices(outside, ImageSpec(out_of_fov="drop"))
     assert not keep.any()
 
 
@@ -189,7 +296,11 @@ def test_per_beam_table_uses_nearest_beam():
     rows, _, keep = P.pixel_indices(np.stack([point_at(e, 1.0, 10.0) for e in elev]), spec)
     assert keep.all()
     np.testing.assert_array_equal(rows, [0, 0, 1, 1, 2, 2, 3, 3])
-    _, _, keep = P.pixel_indices(np.stack([point_at(13.1, 1.0, 10.0), point_at(-12.1, 1.0, 10.0)]), spec)
+    outside = np.stack([point_at(13.1, 1.0, 10.0), point_at(-12.1, 1.0, 10.0), point_at(-60.0, 1.0, 10.0)])
+    rows, _, keep = P.pixel_indices(outside, spec)  # clamp: the nearest beam, however far off
+    assert keep.all()
+    np.testing.assert_array_equal(rows, [0, 3, 3])
+    _, _, keep = P.pixel_indices(outside, ImageSpec(height=4, width=32, beam_elevations_deg=beams, out_of_fov="drop"))
     assert not keep.any()
     # a recovered point lies on its beam
     img = P.scan_to_image(point_at(6.5, 1.0, 10.0)[None], spec)

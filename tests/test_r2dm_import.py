@@ -3,6 +3,7 @@
 import json
 import os
 import pickle
+import re
 import sys
 import zipfile
 from pathlib import Path
@@ -255,3 +256,228 @@ def test_converted_unconditional_checkpoint_runs_repaint(tmp_path):
     out = np.asarray(sampling.repaint(params, sparse, steps=2, resamples=2, key=jax.random.key(0)))
     assert out.shape == (1, 64, 1024, 2) and np.all(np.isfinite(out))
     np.testing.assert_array_equal(out[:, ::4], sparse)
+
+
+# --------------------------------------------------------------------------- Fast-LiDAR fork
+FAST = Path(__file__).parent / "fixtures" / "fastlidar"
+FAST_CKPT = FAST / "fastlidar_small.pth"
+
+
+@pytest.fixture(scope="module")
+def fast_ema():
+    return ri.convert_r2dm_checkpoint(FAST_CKPT)
+
+
+def _nhwc(a):
+    return np.asarray(a).transpose(0, 2, 3, 1)
+
+
+def test_fastlidar_checkpoint_is_detected_as_conditional(fast_ema):
+    """The fork's flat cfg and denoiser.* keys are recognised; the model is conditional (4x)."""
+    opened = ri.read_r2dm_checkpoint(FAST_CKPT)
+    try:
+        assert opened.format == "fastlidar" and opened.global_step == 10000
+        coords = opened.weights["denoiser.coords"].numpy()[0].transpose(1, 2, 0)
+    finally:
+        opened.close()
+    cfg = fast_ema.config
+    m = cfg.model
+    assert (cfg.image.height, cfg.image.width) == (32, 256)  # from cfg["resolution"]
+    assert (m.base_channels, m.channel_multipliers, m.num_res_blocks, m.num_heads) == (8, (1, 2, 4, 8), 2, 4)
+    assert not cfg.masks.unconditional and cfg.masks.families == ("upsample",) and cfg.masks.upsample_factors == (4,)
+    assert cfg.train.batch_size == 2 and cfg.train.ema_decay == 0.995
+    assert count_parameters(fast_ema) == 355_490
+    np.testing.assert_array_equal(np.asarray(fast_ema.coords), coords)
+    assert ri.read_r2dm_checkpoint(CKPT).format == "r2dm"
+
+
+def test_fastlidar_ema_network_matches_every_sampling_step(fast_ema, jdenoise):
+    """ema_weights: each of the 8 (and 2) network calls of the fork's conditional sampler."""
+    d = np.load(FAST / "fastlidar_small_sample.npz")
+    worst = 0.0
+    for run in ("n8", "n2"):
+        for x, lam, ref in zip(d[f"{run}/net_in"], d[f"{run}/net_cond"], d[f"{run}/eps_hat"]):
+            eps = np.asarray(jdenoise(fast_ema, _nhwc(x), lam))
+            worst = max(worst, float(np.abs(eps - _nhwc(ref)).max()))
+    assert worst <= 1e-4, f"max abs error {worst}"
+
+
+def test_fastlidar_training_weights_match_the_loss_evaluation(jdenoise):
+    """weights (use_ema=False): the network output of the recorded training-loss evaluation."""
+    raw = ri.convert_r2dm_checkpoint(FAST_CKPT, use_ema=False)
+    t = np.load(FAST / "fastlidar_small_train.npz")
+    out = np.asarray(jdenoise(raw, _nhwc(t["x_t_blended"]), t["net_cond"]))
+    err = np.abs(out - _nhwc(t["net_out"])).max()
+    assert err <= 1e-4, f"max abs error {err}"
+    assert np.abs(out - _nhwc(t["eps"])).max() > 0.1  # a real comparison: not the target itself
+
+
+def test_torch_named_gradients_map_onto_our_weight_tree(fast_ema):
+    """weights_from_torch maps the fixture's 168 recorded gradients (grad/denoiser.*) onto our
+    pytree with the same transposes as the weights; weights_to_torch inverts it exactly."""
+    t = np.load(FAST / "fastlidar_small_train.npz")
+    grads = {k[len("grad/"):]: t[k] for k in t.files if k.startswith("grad/")}
+    assert len(grads) == 168
+    ours = ri.weights_from_torch(grads, fast_ema.config)
+    assert jax.tree_util.tree_structure(ours) == jax.tree_util.tree_structure(fast_ema.weights)
+    for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(fast_ema.weights)):
+        assert a.shape == b.shape
+    np.testing.assert_array_equal(ours["in_conv"]["kernel"], grads["denoiser.in_conv.weight"].transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(ours["down_3"]["attn"]["qkv"]["kernel"],
+                                  grads["denoiser.d_block4.self_attn_block.attn.in_proj_weight"].T)
+    back = ri.weights_to_torch(ours, fast_ema.config, ri.FASTLIDAR_KEYS)
+    assert set(back) == set(grads) and all(np.array_equal(back[k], grads[k]) for k in grads)
+    # the same call on R2DM's names; a missing tensor is named
+    r2dm_named = {"model." + k[len("denoiser."):]: v for k, v in grads.items()}
+    np.testing.assert_array_equal(ri.weights_from_torch(r2dm_named, fast_ema.config)["out_conv"]["bias"], grads["denoiser.out_conv.bias"])
+    del grads["denoiser.u_block2.upsample.1.bias"]
+    with pytest.raises(ValueError, match=r"missing key 'denoiser\.u_block2\.upsample\.1\.bias'"):
+        ri.weights_from_torch(grads, fast_ema.config)
+
+
+def test_cli_converts_a_fastlidar_checkpoint(tmp_path, fast_ema, capsys):
+    """`lidarup convert-r2dm --conditional fastlidar_small.pth OUT` (and without the flag)."""
+    from lidarup_jax import cli
+    from lidarup_jax.checkpoint import read_meta, restore_params
+
+    for flag in (["--conditional"], []):
+        out = tmp_path / f"conv{len(flag)}"
+        assert cli.main(["convert-r2dm", *flag, str(FAST_CKPT), str(out)]) == 0
+        assert "Fast-LiDAR, conditional" in capsys.readouterr().out
+        restored = restore_params(out)
+        assert restored.config == fast_ema.config and read_meta(out)["step"] == 10000
+        for a, b in zip(jax.tree_util.tree_leaves(restored.weights), jax.tree_util.tree_leaves(fast_ema.weights)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# --------------------------------------------------------------------------- writer
+def _per_level_params(seed=0):
+    """A random 32x256 model with per-level blocks, non-default multipliers and heads."""
+    import dataclasses
+
+    from lidarup_jax.config import ImageSpec, ModelConfig
+    from lidarup_jax.model import init_params
+
+    config = dataclasses.replace(
+        load_config("r2dm"),
+        name="per-level",
+        image=ImageSpec(height=32, width=256),
+        model=ModelConfig(base_channels=8, channel_multipliers=(1, 2, 3, 4), num_res_blocks=(1, 2, 1, 2), num_heads=4),
+    )
+    params = init_params(config, jax.random.key(seed))
+    rng = np.random.default_rng(seed)
+    return params.replace(weights=jax.tree_util.tree_map(
+        lambda w: np.asarray(w) + rng.normal(0, 0.05, w.shape).astype(np.float32), params.weights))
+
+
+def test_written_per_level_checkpoint_converts_back_exactly(tmp_path, jdenoise, capsys):
+    """write_r2dm_checkpoint -> `lidarup convert-r2dm` gives the same network, every key 1:1."""
+    from lidarup_jax import cli
+    from lidarup_jax.checkpoint import read_meta, restore_params
+
+    params, ema = _per_level_params(0), _per_level_params(1)
+    path = tmp_path / "per_level.pth"
+    ri.write_r2dm_checkpoint(path, params, ema_params=ema, global_step=77)
+    opened = ri.read_r2dm_checkpoint(path)
+    try:
+        assert opened.format == "r2dm" and opened.global_step == 77
+        assert opened.cfg["model"]["num_residual_blocks"] == [1, 2, 1, 2]
+        kmap, buffers = ri.r2dm_key_map(params.config), ri.r2dm_buffer_shapes(params.config)
+        assert set(opened.weights) == set(opened.ema_weights) == set(kmap) | set(buffers) | {"_dummy"}
+        assert len(kmap) == len(jax.tree_util.tree_leaves(params.weights)) == len({p for p, _ in kmap.values()})
+        for key, (_, shape) in kmap.items():
+            assert opened.weights[key].shape == shape and opened.weights[key].dtype == np.float32, key
+        assert opened.weights["model.d_block2.residual_blocks.0.scale"].shape == ()
+        assert "model.d_block2.residual_blocks.1.conv1.weight" in opened.weights
+        assert "model.u_block3.residual_blocks.1.conv1.weight" not in opened.weights
+    finally:
+        opened.close()
+
+    out = tmp_path / "converted"
+    assert cli.main(["convert-r2dm", str(path), str(out)]) == 0
+    assert "[1, 2, 1, 2] blocks/level" in capsys.readouterr().out
+    conv = restore_params(out)
+    assert conv.config.model == ema.config.model and conv.config.masks.unconditional
+    assert (conv.config.image.height, conv.config.image.width) == (32, 256) and read_meta(out)["step"] == 77
+    np.testing.assert_array_equal(np.asarray(conv.coords), np.asarray(ema.coords))
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1, 1, (2, 32, 256, 2)).astype(np.float32)
+    lam = np.array([-2.0, 5.0], np.float32)
+    want = np.asarray(jdenoise(ema, x, lam))
+    # the network depends on config.model and the image size (equal, checked above); reusing
+    # the original's config spares a second compilation for the converted training fields
+    err = np.abs(np.asarray(jdenoise(conv.replace(config=ema.config), x, lam)) - want).max()
+    assert err <= 1e-5, f"max abs error {err}"
+    assert np.abs(want).max() > 0.1
+    raw = ri.convert_r2dm_checkpoint(path, use_ema=False)
+    np.testing.assert_array_equal(raw.weights["down_1"]["res_1"]["conv1"]["kernel"], params.weights["down_1"]["res_1"]["conv1"]["kernel"])
+
+
+def test_per_level_list_that_disagrees_with_the_weights_is_refused(tmp_path, capsys):
+    from lidarup_jax import cli
+
+    params = _per_level_params(0)
+    for blocks, pattern in [
+        ([1, 3, 1, 2], r"level 2 has 2 residual blocks, so key 'model\.d_block2\.residual_blocks\.2\.conv1\.weight' is missing"),
+        ([1, 1, 1, 2], r"level 2 has 2 residual blocks, so key 'model\.d_block2\.residual_blocks\.1\.conv1\.weight' is unexpected"),
+    ]:
+        cfg = ri.r2dm_cfg(params.config)
+        cfg["model"]["num_residual_blocks"] = blocks
+        path = tmp_path / "bad.pth"
+        ri.write_r2dm_checkpoint(path, params, cfg)
+        with pytest.raises(ValueError, match=r"cfg\.model\.num_residual_blocks=\[.*\] disagrees with the weights"):
+            ri.convert_r2dm_checkpoint(path)
+        assert cli.main(["convert-r2dm", str(path), str(tmp_path / "x")]) == 2
+        assert re.search(pattern, capsys.readouterr().err)
+    cfg = ri.r2dm_cfg(params.config)
+    cfg["model"]["num_residual_blocks"] = [1, 2, 1]
+    with pytest.raises(ValueError, match=r"num_residual_blocks=\[1, 2, 1\] has 3 entries, the weights have 4 levels"):
+        ri.config_from_r2dm(cfg, {k: v for k, v in ri.read_r2dm_checkpoint(path).weights.items()}, "ckpt")
+
+
+def test_writer_reproduces_both_authors_layouts(tmp_path, fast_ema, ema_params):
+    """Written files have the keys, order, shapes and dtypes of the authors' own checkpoints."""
+    ref = json.loads((FAST / "fastlidar_small_keys.json").read_text())
+    path = tmp_path / "fork.pth"
+    ri.write_r2dm_checkpoint(path, fast_ema, global_step=10000, format="fastlidar")
+    mine = ri.read_r2dm_checkpoint(path)
+    try:
+        assert mine.format == "fastlidar"
+        got = [(k, list(t.shape), str(t.dtype)) for k, t in mine.weights.items()]
+        assert got == [(k, s, d) for k, (s, d) in ref["state_dict_keys"].items()]
+        for key in ("model_base_channels", "model_num_residual_blocks", "model_attn_num_heads", "model_gn_num_groups",
+                    "model_coords_embedding", "diffusion_mask", "diffusion_objective", "lr", "ema_decay"):
+            assert mine.cfg[key] == ref["cfg"][key], key
+        assert list(mine.cfg["resolution"]) == ref["cfg"]["resolution"]
+        assert set(mine.cfg) <= set(ref["cfg"])
+        # every tensor, buffers included, equals the fork's own file
+        orig = ri.read_r2dm_checkpoint(FAST_CKPT)
+        for k, t in mine.ema_weights.items():
+            np.testing.assert_array_equal(t.numpy(), orig.ema_weights[k].numpy(), err_msg=k)
+        orig.close()
+    finally:
+        mine.close()
+    back = ri.convert_r2dm_checkpoint(path)
+    assert back.config == fast_ema.config
+    # R2DM's layout: the key order of r2dm_small.pth
+    path = tmp_path / "r2dm.pth"
+    ri.write_r2dm_checkpoint(path, ema_params)
+    a, b = ri.read_r2dm_checkpoint(path), ri.read_r2dm_checkpoint(CKPT)
+    try:
+        assert [(k, t.shape, t.dtype) for k, t in a.weights.items()] == [(k, t.shape, t.dtype) for k, t in b.weights.items()]
+        for k, t in a.ema_weights.items():
+            np.testing.assert_array_equal(t.numpy(), b.ema_weights[k].numpy(), err_msg=k)
+    finally:
+        a.close(), b.close()
+
+
+def test_writer_refuses_what_r2dm_cannot_build(tmp_path):
+    import dataclasses
+
+    params = _per_level_params(0)
+    bad = params.replace(config=dataclasses.replace(params.config, model=dataclasses.replace(
+        params.config.model, attention_levels=(False, False, True, True))))
+    with pytest.raises(ValueError, match=r"cannot represent attention_levels \(False, False, True, True\)"):
+        ri.write_r2dm_checkpoint(tmp_path / "x.pth", bad)
+    with pytest.raises(ValueError, match="format must be"):
+        ri.write_r2dm_checkpoint(tmp_path / "x.pth", params, format="onnx")

@@ -196,3 +196,117 @@ def test_a_perfect_denoiser_reconstructs_the_target(monkeypatch, prediction, pri
     monkeypatch.setattr(sampling, "denoise_cached", oracle)
     out = np.asarray(sampling.sample_inpaint(params, jnp.asarray(gt), jnp.asarray(mask), sampling.per_sample_keys(None, 2), steps=8))
     np.testing.assert_allclose(out, gt, atol=3e-3)
+
+
+# --------------------------------------------------------------------------------------------
+# The noise seam, trajectories and the final clamp
+# --------------------------------------------------------------------------------------------
+
+
+def _key_draws(keys, counters, shape):
+    """(len(counters), B, *shape): the documented default draws normal(fold_in(keys[b], c))."""
+    return jnp.stack([jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, c), shape))(keys) for c in counters])
+
+
+def test_noises_replace_the_key_draws_in_the_documented_order(micro_params):
+    dense, mask, _, _ = sampling._dense_from_sparse(micro_params, _sparse(2, seed=7), None)
+    keys = sampling.per_sample_keys(jax.random.key(3), 2)
+    want = sampling.sample_inpaint(micro_params, dense, mask, keys, steps=3)
+    noises = _key_draws(keys, range(4), dense.shape[1:])  # [initial, step 0, step 1, step 2]
+    got = sampling.sample_inpaint(micro_params, dense, mask, None, steps=3, noises=noises)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-6)  # XLA fuses differently: ulps
+    other = sampling.sample_inpaint(micro_params, dense, mask, None, steps=3, noises=noises[::-1])
+    assert not np.array_equal(np.asarray(other), np.asarray(want))
+    with pytest.raises(ValueError, match=r"noises: expected shape \(4, 2, 16, 64, 2\)"):
+        sampling.sample_inpaint(micro_params, dense, mask, None, steps=3, noises=noises[:3])
+
+
+def test_repaint_noises_follow_repaint_draw_index():
+    params = init_params(micro_config("r2dm"), jax.random.key(0))
+    dense, mask, _, _ = sampling._dense_from_sparse(params, _sparse(1, seed=8), None)
+    keys = sampling.per_sample_keys(jax.random.key(4), 1)
+    want = sampling.sample_repaint(params, dense, mask, keys, steps=3, resamples=2, jump=1)
+    # the default: transition c (1-based) draws fold_in(key, 2c) for its step, 2c + 1 for the known part
+    step_index, known_index = sampling.repaint_draw_index(3, 2, 1)
+    assert 1 + len(step_index) + int(np.sum(known_index >= 0)) == 13  # 1 + 2 x 5 reverse + 2 forward
+    noises = np.zeros((13,) + dense.shape, np.float32)
+    noises[0] = _key_draws(keys, [0], dense.shape[1:])[0]
+    for c, (i, j) in enumerate(zip(step_index, known_index), start=1):
+        noises[i] = _key_draws(keys, [2 * c], dense.shape[1:])[0]
+        if j >= 0:
+            noises[j] = _key_draws(keys, [2 * c + 1], dense.shape[1:])[0]
+    got = sampling.sample_repaint(params, dense, mask, None, steps=3, resamples=2, jump=1, noises=jnp.asarray(noises))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="noises: expected shape"):
+        sampling.sample_repaint(params, dense, mask, None, steps=3, resamples=2, jump=1, noises=jnp.asarray(noises[1:]))
+
+
+def test_trajectory_is_off_by_default_and_ends_at_the_sample(micro_params):
+    import dataclasses
+
+    from lidarup_jax.config import DiffusionConfig
+
+    cfg = dataclasses.replace(micro_params.config, diffusion=DiffusionConfig(clamp_output=False))
+    params = micro_params.replace(config=cfg)
+    dense, mask, _, _ = sampling._dense_from_sparse(params, _sparse(1), None)
+    keys = sampling.per_sample_keys(None, 1)
+    plain = sampling.sample_inpaint(params, dense, mask, keys, steps=3)
+    out, traj = sampling.sample_inpaint(params, dense, mask, keys, steps=3, return_trajectory=True)
+    assert isinstance(plain, jax.Array) and traj.shape == (3,) + dense.shape
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(plain))
+    np.testing.assert_array_equal(np.asarray(traj[-1]), np.asarray(out))
+    np.testing.assert_array_equal(np.asarray(traj[:, :, ::4]), np.broadcast_to(np.asarray(dense[:, ::4]), (3, 1, 4, 64, 2)))
+    assert not np.allclose(np.asarray(traj[0]), np.asarray(traj[1]))
+
+
+def _oracle_at_the_bounds(monkeypatch, name, unconditional=False):
+    """A model whose denoiser knows a clean image at exactly +-1, so that the last step's
+    noise pushes about half the generated pixels out of [-1, 1]."""
+    import dataclasses
+
+    from lidarup_jax import diffusion
+
+    cfg = micro_config("r2dm" if unconditional else "c")
+    params = init_params(dataclasses.replace(cfg, name=name), jax.random.key(0))
+    clean = jnp.asarray(np.where(np.random.default_rng(1).uniform(size=(1, 16, 64, 2)) < 0.5, -1.0, 1.0), jnp.float32)
+
+    def oracle(params_, coord_term, x, log_snr, *, prior=None):
+        alpha, sigma = diffusion.alpha_sigma(log_snr)
+        return (x - diffusion.expand_to(alpha, x) * clean) / diffusion.expand_to(sigma, x)
+
+    monkeypatch.setattr(sampling, "denoise_cached", oracle)
+    return params
+
+
+@pytest.mark.parametrize("clamp", [True, False])
+def test_final_clamp_keeps_known_pixels(monkeypatch, clamp):
+    import dataclasses
+
+    params = _oracle_at_the_bounds(monkeypatch, f"oracle-bounds-{clamp}")
+    params = params.replace(config=dataclasses.replace(params.config, diffusion=dataclasses.replace(params.config.diffusion, clamp_output=clamp)))
+    mask = jnp.asarray(np.broadcast_to((np.arange(16) % 4 != 0)[None, :, None], (1, 16, 64)), jnp.float32)
+    x_known = jnp.full((1, 16, 64, 2), 1.5)  # out of range on purpose: the clamp must not touch it
+    out = np.asarray(sampling.sample_inpaint(params, x_known, mask, sampling.per_sample_keys(None, 1), steps=4))
+    np.testing.assert_array_equal(out[:, ::4], 1.5)
+    gen = out[:, np.arange(16) % 4 != 0]
+    assert np.abs(gen).max() <= 1.0 if clamp else np.abs(gen).max() > 1.0
+    np.testing.assert_allclose(np.abs(gen), 1.0, atol=3e-3)
+
+
+@pytest.mark.parametrize("clamp", [True, False])
+def test_repaint_final_clamp_and_r2dm_known_pixels(monkeypatch, clamp):
+    import dataclasses
+
+    params = _oracle_at_the_bounds(monkeypatch, f"oracle-bounds-repaint-{clamp}", unconditional=True)
+    params = params.replace(config=dataclasses.replace(params.config, diffusion=dataclasses.replace(params.config.diffusion, clamp_output=clamp)))
+    sparse = _sparse(1, seed=2)
+    dense, mask, _, _ = sampling._dense_from_sparse(params, sparse, None)
+    keys = sampling.per_sample_keys(None, 1)
+    exact = np.asarray(sampling.sample_repaint(params, dense, mask, keys, steps=3, resamples=2, jump=1))
+    r2dm = np.asarray(sampling.sample_repaint(params, dense, mask, keys, steps=3, resamples=2, jump=1, exact_known=False))
+    np.testing.assert_array_equal(exact[:, ::4], sparse)  # the default: known rows exactly
+    np.testing.assert_array_equal(exact[:, 1::4], r2dm[:, 1::4])
+    off = np.abs(r2dm[:, ::4] - sparse).max()  # R2DM: noised to lambda = 15, sigma ~ 5.5e-4
+    assert 1e-4 < off < 5e-3
+    gen = exact[:, np.arange(16) % 4 != 0]
+    assert np.abs(gen).max() <= 1.0 if clamp else np.abs(gen).max() > 1.0

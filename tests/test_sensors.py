@@ -185,3 +185,105 @@ def test_sparse_spec_linear_and_per_beam():
         S.sparse_spec("vlp16", 0)
     img = jnp.zeros((2, 64, 32, 2))
     assert jax.jit(lambda x: S.thin_to_sparse(x, 4))(img).shape == (2, 16, 32, 2)
+
+
+# ------------------------------------------------------------------ VLP-32C, OS0/OS2, metadata
+
+CADC = LIDAR / "cadc_vlp32c" / "linassign_0000000000.bin"
+NCLT = LIDAR / "nclt_hdl32e" / "scancontext_nclt_1326652795280148.bin"
+OUSTER_JSON = LIDAR / "ouster" / "OS-1-128_v2.3.0_1024x10.json"
+
+
+def _far(points, origin=(0.0, 0.0, 0.0), metres=10.0):
+    return np.linalg.norm(points[:, :3] - np.asarray(origin), axis=1) > metres
+
+
+def test_vlp32c_preset_fits_the_cadc_scan():
+    """CADC (VLP-32C) carries no ring index: every point beyond 10 m must sit within 0.1 deg of
+    one beam of the table (the closest beams are 0.333 deg apart), nearly every beam must be hit,
+    and the HDL-32E table (same beam count) must not fit."""
+    pts = np.fromfile(CADC, dtype=np.float32).reshape(-1, 4)
+    far = _far(pts)
+    r = np.linalg.norm(pts[far, :3], axis=1)
+    elev = np.degrees(np.arcsin(pts[far, 2] / r))
+
+    def fit(sensor):
+        table = np.asarray(sensor.beam_elevations_deg)
+        dist = np.abs(elev[:, None] - table[None])
+        return (dist.min(axis=1) < 0.1).mean(), np.unique(dist.argmin(axis=1)).size
+
+    share, beams = fit(S.get_sensor("vlp32c"))
+    assert far.sum() > 30000 and share >= 0.99 and beams >= 30
+    rows, _, keep = P.pixel_indices(pts[far], S.get_sensor("vlp32c"))
+    assert keep.mean() >= 0.99  # inside the table's elevation span and range limits
+    wrong, _ = fit(S.get_sensor("hdl32e"))
+    assert wrong < 0.5
+
+
+def test_vlp32c_table_equals_velodyne_decoders_calibration():
+    pytest.importorskip("velodyne_decoder")
+    import importlib.resources
+    import re
+
+    text = (importlib.resources.files("velodyne_decoder") / "calibrations" / "VLP-32C.yml").read_text()
+    vert = sorted((np.degrees(float(v)) for v in re.findall(r"vert_correction:\s*([-0-9.eE]+)", text)), reverse=True)
+    np.testing.assert_allclose(S.VLP32C_BEAM_ELEVATIONS_DEG, vert, atol=1e-3)
+
+
+def test_hdl32e_preset_fits_nclt_laser_ids():
+    """NCLT stores uint16 x, y, z (* 0.005 - 100 m), uint8 intensity, uint8 laser id (firing
+    order: even ids -30.67 + 4/3 k, odd ids -9.33 + 4/3 k). Its points sit 1.05 m above the
+    optical centre's frame (measured: 100 % agreement from 1.0 to 1.1 m, < 92 % outside), so
+    the sensor's origin is (0, 0, -1.05)."""
+    raw = np.fromfile(NCLT, dtype=np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")]))
+    xyz = np.stack([raw["x"], raw["y"], raw["z"]], axis=1) * 0.005 - 100.0
+    pts = np.concatenate([xyz, raw["i"][:, None] / 255.0], axis=1).astype(np.float32)
+    laser = raw["l"].astype(int)
+    elev = np.where(laser % 2 == 0, -30.67, -9.33) + (laser // 2) * 4.0 / 3.0
+    sensor = dataclasses.replace(S.get_sensor("hdl32e"), origin_m=(0.0, 0.0, -1.05))
+    own_row = np.abs(np.asarray(sensor.beam_elevations_deg)[None] - elev[:, None]).argmin(axis=1)
+    far = _far(pts, sensor.origin_m)
+    rows, _, keep = P.pixel_indices(pts, sensor)
+    assert far.sum() > 15000
+    assert np.mean(keep[far] & (rows[far] == own_row[far])) >= 0.99
+    # without the origin shift the same table puts far fewer points into their own row
+    rows0, _, keep0 = P.pixel_indices(pts, S.get_sensor("hdl32e"))
+    assert np.mean(keep0[far] & (rows0[far] == own_row[far])) < 0.9
+
+
+@pytest.mark.parametrize("family,fov", [("os0", 90.0), ("os2", 22.5)])
+@pytest.mark.parametrize("beams", [32, 64, 128])
+def test_ouster_nominal_presets_span_the_datasheet_fov(family, fov, beams):
+    s = S.get_sensor(f"{family}-{beams}")
+    table = np.asarray(s.beam_elevations_deg)
+    assert s.beams == beams and s.name == f"{family}-{beams}"
+    np.testing.assert_allclose([table[0], table[-1]], [fov / 2, -fov / 2], atol=1e-9)
+    np.testing.assert_allclose(np.diff(table), -fov / (beams - 1), atol=1e-9)
+    assert s.origin_m == (0.0, 0.0, 0.03618)
+    assert S.get_sensor(f"OS-{family[-1]}-{beams}") is s
+
+
+def test_sensor_from_ouster_metadata_reads_the_units_beams(tmp_path, ouster):
+    s = S.sensor_from_ouster_metadata(OUSTER_JSON)
+    assert (s.name, s.beams, s.image_spec.width) == ("os-1-128", 128, 1024)
+    np.testing.assert_allclose(s.beam_elevations_deg, ouster["beam_altitude_angles"], atol=1e-9)
+    np.testing.assert_allclose(s.origin_m, (0.0, 0.0, 0.03618), atol=1e-12)
+    assert s.beam_azimuths_deg is None  # destaggered: points are projected by their true azimuth
+    assert S.sensor_from_ouster_metadata(OUSTER_JSON.read_text()).image_spec == s.image_spec
+    # the nested (firmware 3.x) layout gives the same sensor
+    import json
+
+    flat = json.loads(OUSTER_JSON.read_text())
+    nested = {"beam_intrinsics": {k: flat[k] for k in ("beam_altitude_angles", "beam_azimuth_angles",
+                                                       "lidar_origin_to_beam_origin_mm")},
+              "lidar_data_format": flat["data_format"], "sensor_info": {"prod_line": flat["prod_line"]},
+              "lidar_to_sensor_transform": flat["lidar_to_sensor_transform"]}
+    assert S.sensor_from_ouster_metadata(nested).image_spec == s.image_spec
+    bad = dict(flat, data_format=dict(flat["data_format"], pixels_per_column=64))
+    with pytest.raises(ValueError, match="128 beam_altitude_angles but pixels_per_column = 64"):
+        S.sensor_from_ouster_metadata(bad)
+    with pytest.raises(ValueError, match="no beam_altitude_angles"):
+        S.sensor_from_ouster_metadata({"prod_line": "OS-1-64"})
+    (tmp_path / "x.json").write_text("not json")
+    with pytest.raises(ValueError, match="x.json: not JSON"):
+        S.sensor_from_ouster_metadata(tmp_path / "x.json")

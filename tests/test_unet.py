@@ -222,3 +222,29 @@ def test_no_coordinate_encoding():
     out = _apply(m, v, x, lam, coords)
     out2 = _apply(m, v, x, lam, coords + 1.0)  # coords are ignored
     np.testing.assert_array_equal(np.asarray(out), np.asarray(out2))
+
+
+def test_per_level_residual_blocks_down_and_up():
+    """num_res_blocks=(1, 2): level k's down and up block both get blocks_per_level[k] blocks
+    (R2DM's per-level list); an int means the same count everywhere."""
+    cfg = dataclasses.replace(MICRO, num_res_blocks=(1, 2))
+    assert cfg.blocks_per_level == (1, 2) and MICRO.blocks_per_level == (1, 1)
+    m, v, x, lam, coords = _init(cfg)
+    p = v["params"]
+    res = {name: sorted(k for k in p[name] if k.startswith("res_")) for name in ("down_0", "down_1", "up_0", "up_1")}
+    assert res == {"down_0": ["res_0"], "down_1": ["res_0", "res_1"], "up_0": ["res_0"], "up_1": ["res_0", "res_1"]}
+    out = _apply(m, v, x, lam, coords)
+    assert out.shape == x.shape and np.all(np.isfinite(np.asarray(out)))
+    # the second block of level 1 is used: perturbing it changes the output
+    v2 = jax.tree_util.tree_map(lambda a: a, v)
+    v2["params"]["down_1"]["res_1"]["conv2"]["kernel"] = v["params"]["down_1"]["res_1"]["conv2"]["kernel"] * 2.0
+    assert np.abs(np.asarray(_apply(m, v2, x, lam, coords)) - np.asarray(out)).max() > 1e-4
+
+
+def test_time_embedding_width():
+    cfg = dataclasses.replace(MICRO, temb_channels=24)
+    _, v, *_ = _init(cfg, perturb=False)
+    p = v["params"]
+    assert p["time_mlp_in"]["kernel"].shape == (8, 24) and p["time_mlp_out"]["kernel"].shape == (24, 24)
+    assert p["down_0"]["res_0"]["adagn"]["kernel"].shape == (24, 16)
+    assert MICRO.time_embedding_channels == 32  # R2DM's default: 4 * base_channels

@@ -9,7 +9,9 @@ per-process sharding is an index map (a block of every global batch) with no coo
 Training pipeline (`make_train_iterator`), in order::
 
     source -> seed(seed) -> shuffle (a new permutation each epoch) -> repeat (forever)
-           -> random_map(augment)      # RNG from (seed, global stream position)
+           -> random_map(augment)      # RNG from (seed, global stream position); only with
+                                       # roll / flip / crop (TrainConfig.augment: R2DM and
+                                       # the paper configs use none, "tiny" roll + flip)
            -> block shard (process i takes positions [i*B, (i+1)*B) of every global batch)
            -> batch(batch_size, drop_remainder) -> threads + prefetch
 
@@ -24,14 +26,15 @@ which is why restoring a saved state replays the stream exactly.
 from __future__ import annotations
 
 import logging
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from lidarup_jax.config import ImageSpec
+from lidarup_jax.config import AUGMENTATIONS, ImageSpec
 
 __all__ = [
     "AugmentConfig",
+    "augment_names",
     "augment_example",
     "roll_azimuth",
     "flip_azimuth",
@@ -88,6 +91,25 @@ class AugmentConfig:
 
     def __repr__(self):
         return f"AugmentConfig(roll={self.roll}, flip={self.flip}, crop_width={self.crop_width})"
+
+
+def augment_names(augment: Union[bool, str, Sequence[str], None]) -> tuple[str, ...]:
+    """Validated augmentation names, a subset of ("roll", "flip") in that order.
+
+    Accepts a sequence of names (e.g. `TrainConfig.augment`), a comma-separated string
+    ("roll,flip"; "none" or "" for none), True (both) or False / None (none).
+    """
+    if augment is True:
+        return AUGMENTATIONS
+    if augment is False or augment is None:
+        return ()
+    if isinstance(augment, str):
+        augment = [] if augment.strip().lower() in ("", "none") else [a.strip() for a in augment.split(",")]
+    names = tuple(augment)
+    bad = [a for a in names if a not in AUGMENTATIONS]
+    if bad:
+        raise ValueError(f"unknown augmentation(s) {bad}; known: {', '.join(AUGMENTATIONS)} (or none)")
+    return tuple(a for a in AUGMENTATIONS if a in names)
 
 
 def augment_example(example: Mapping[str, Any], rng: np.random.Generator, cfg: AugmentConfig) -> dict[str, Any]:
@@ -247,9 +269,7 @@ def make_train_iterator(
     shard_count: Optional[int] = None,
     num_threads: int = 2,
     prefetch: int = 4,
-    augment: bool = True,
-    roll: bool = True,
-    flip: bool = True,
+    augment: Union[bool, str, Sequence[str]] = True,
     keys: Optional[Sequence[str]] = ("image",),
     shuffle: bool = True,
 ) -> ScanBatchIterator:
@@ -261,12 +281,14 @@ def make_train_iterator(
       seed: seed of the shuffle and of the augmentation (0 <= seed < 2**32).
       image_spec: geometry, used only to validate crop_width.
       crop_width: random azimuth crop to this many columns (None: full width). Applied
-        even with ``augment=False`` (then at a random start, without roll/flip).
+        even without roll/flip (then at a random start).
       shard_index, shard_count: this process's shard (default jax.process_index() /
         jax.process_count()); a process reads elements shard_index, shard_index +
         shard_count, ... of the global shuffled stream.
       num_threads, prefetch: grain read threads and prefetch buffer (elements).
-      augment: random roll + flip (see `roll`, `flip`).
+      augment: which random augmentations to apply: names from ("roll", "flip"), e.g.
+        ``config.train.augment`` (``()`` for the paper configs: the images pass unchanged
+        apart from the crop); True means both, False none (see `augment_names`).
       keys: element keys kept in the batch (default only "image"; None keeps all;
         "label" is augmented with the image).
       shuffle: shuffle each epoch (on by default).
@@ -283,7 +305,8 @@ def make_train_iterator(
         raise ValueError("make_train_iterator: the source is empty")
     shard_index, shard_count = _check_shard(shard_index, shard_count)
     crop_width = _spec_crop(image_spec, crop_width)
-    cfg = AugmentConfig(roll=augment and roll, flip=augment and flip, crop_width=crop_width)
+    names = augment_names(augment)
+    cfg = AugmentConfig(roll="roll" in names, flip="flip" in names, crop_width=crop_width)
 
     ds = grain.MapDataset.source(source).seed(int(seed))
     if shuffle:

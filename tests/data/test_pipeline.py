@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lidarup_jax.config import TrainConfig, load_config
 from lidarup_jax.data.pipeline import (
     AugmentConfig,
     augment_example,
+    augment_names,
     crop_azimuth,
     make_eval_iterator,
     make_train_iterator,
@@ -83,6 +85,53 @@ def test_train_batches_are_augmented_column_permutations_of_source_scans():
         assert 0 <= idx < 12
     assert any(flipped) and not all(flipped), "flip should be random"
     assert len(starts) > 3, "roll should be random"
+
+
+@pytest.mark.parametrize("name", ["c", "e", "r2dm"])
+def test_paper_configs_leave_images_unchanged_except_for_the_crop(name):
+    augment = load_config(name).train.augment
+    assert augment == ()  # R2DM and the authors' code train without roll / flip
+    whole = [x for b in _take(_train(CodedSource(8), augment=augment), 4) for x in b["image"]]
+    for img in whole:
+        np.testing.assert_array_equal(img, _coded_image(_decode(img)[0]))
+    starts = set()
+    for img in (x for b in _take(_train(CodedSource(8), augment=augment, crop_width=8), 6) for x in b["image"]):
+        idx, rows, cols = _decode(img)
+        assert ((cols[0, 1:] - cols[0, :-1]) % W == 1).all(), "a crop never mirrors"
+        np.testing.assert_array_equal(img, crop_azimuth(_coded_image(idx), int(cols[0, 0]), 8))
+        starts.add(int(cols[0, 0]))
+    assert len(starts) > 3, "the crop start is still random"
+
+
+def test_tiny_config_rolls_and_flips():
+    augment = load_config("tiny").train.augment
+    assert augment == ("roll", "flip")
+    images = [x for b in _take(_train(CodedSource(8), augment=augment), 6) for x in b["image"]]
+    changed, flipped = 0, 0
+    for img in images:
+        idx, _, cols = _decode(img)
+        changed += not np.array_equal(img, _coded_image(idx))
+        flipped += bool(((cols[0, 1:] - cols[0, :-1]) % W == W - 1).all())
+    assert changed > 0.8 * len(images) and 0 < flipped < len(images)
+    # each on its own: roll never mirrors, flip never shifts
+    for img in (x for b in _take(_train(CodedSource(8), augment=("roll",)), 3) for x in b["image"]):
+        assert ((np.diff(_decode(img)[2][0]) % W) == 1).all()
+    for img in (x for b in _take(_train(CodedSource(8), augment="flip"), 3) for x in b["image"]):
+        cols = _decode(img)[2][0]
+        assert cols.tolist() in (list(range(W)), list(range(W))[::-1])
+
+
+def test_augment_names_are_validated():
+    assert augment_names(True) == ("roll", "flip") and augment_names(False) == () and augment_names(None) == ()
+    assert augment_names("flip,roll") == ("roll", "flip") and augment_names("none") == () and augment_names(()) == ()
+    with pytest.raises(ValueError, match="unknown augmentation.*'crop'"):
+        augment_names(("roll", "crop"))
+    with pytest.raises(ValueError, match="unknown augmentation"):
+        _train(CodedSource(4), augment="rotate")
+    with pytest.raises(ValueError, match="augment"):
+        TrainConfig(augment=("roll", "crop"))
+    with pytest.raises(ValueError, match="augment"):
+        TrainConfig(augment="roll")  # a bare string is not a tuple of names
 
 
 def test_one_epoch_is_a_permutation_and_epochs_differ():

@@ -4,6 +4,7 @@ Every run is a real subprocess of the command users type. Runs share a persisten
 cache so that each child compiles the (micro) train step once.
 """
 
+import dataclasses
 import json
 import os
 import random
@@ -21,7 +22,7 @@ import pytest
 
 from helpers import FIXTURES, micro_config
 from lidarup_jax.checkpoint import TrainCheckpointer
-from lidarup_jax.config import config_to_dict
+from lidarup_jax.config import config_to_dict, load_config
 from lidarup_jax.training import init_train_state
 
 REPO = Path(__file__).resolve().parents[2]
@@ -89,9 +90,29 @@ def test_help_lists_options():
         assert flag in res.stdout
 
 
+def test_augment_and_precision_flags_override_the_config():
+    from experiments.train import _override_train, build_parser
+
+    parse = build_parser().parse_args
+    c, tiny = load_config("c"), load_config("tiny")
+    assert _override_train(c, parse([])) == c  # defaults: the config's own
+    assert _override_train(tiny, parse([])).train.augment == ("roll", "flip")
+    assert _override_train(c, parse(["--augment", "flip,roll"])).train.augment == ("roll", "flip")
+    assert _override_train(tiny, parse(["--augment", "none"])).train.augment == ()
+    assert _override_train(c, parse(["--augment", "roll"])).train.augment == ("roll",)
+    with pytest.raises(SystemExit, match="--augment.*'crop'"):
+        _override_train(c, parse(["--augment", "roll,crop"]))
+    bf16 = _override_train(c, parse(["--precision", "bfloat16", "--steps", "7"]))
+    assert bf16.model.compute_dtype == "bfloat16" and bf16.train.total_steps == 7
+    assert dataclasses.replace(bf16.model, compute_dtype="float32") == c.model  # nothing else changes
+    with pytest.raises(SystemExit):
+        parse(["--precision", "float16"])
+
+
 def test_training_reports_and_resumes(setup, reference):
     out = reference["stdout"]
     assert "done: 12 steps" in out and "loss fell from" in out and "checkpoint (EMA weights) in" in out
+    assert "float32 compute, augment none" in out  # paper config c: no roll / flip
     assert (reference["workdir"] / "summary.json").exists()
     log = [json.loads(l) for l in (reference["workdir"] / "logs" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log if "loss" in r] == list(range(1, 13))
@@ -202,12 +223,13 @@ def test_holdout_real_synthetic_mix_and_init_from(setup, reference, tmp_path):
     # --init-from takes the checkpoint's own config when --config is left out
     cmd = [sys.executable, "-m", "experiments.train", "--init-from", str(ckpt), "--data-dir", str(setup["data"]),
            "--workdir", str(workdir), "--num-threads", "1", "--holdout", "1", "--repeat-real", "3",
-           "--mix-synthetic", "4", "--steps", "3", "--eval-scans", "1", "--checkpoint-every", "3"]
+           "--mix-synthetic", "4", "--steps", "3", "--eval-scans", "1", "--checkpoint-every", "3",
+           "--precision", "bfloat16"]  # a float32 checkpoint fine-tuned with bf16 compute
     res = subprocess.run(cmd, cwd=REPO, env=_env(setup), capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     assert "3 .bin scans under" in res.stdout and "1 held out: odometry00_000015.bin" in res.stdout
     assert "x3 + 4 built-in synthetic scans" in res.stdout and f"initialised from {ckpt}" in res.stdout
-    assert "4x upsampling on 1 held-out scans" in res.stdout
+    assert "4x upsampling on 1 held-out scans" in res.stdout and "bfloat16 compute" in res.stdout
     tuned = restore_params(workdir / "checkpoints")
     a, b = jax.tree_util.tree_leaves(start.weights), jax.tree_util.tree_leaves(tuned.weights)
     assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))

@@ -1,0 +1,172 @@
+"""Point clouds in, point clouds out (`lidarup_jax.cloud`): geometry planning, per-scan numerics,
+and `upsample_points` / `upsample_clouds` on real scans with a 64x64 micro model."""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from lidarup_jax import cli, cloud
+from lidarup_jax.cloud import GeometryError
+from lidarup_jax.config import ImageSpec, ModelConfig, load_config
+from lidarup_jax.data.formats import read_fields, read_points
+from lidarup_jax.projection import elevation_table_deg
+from lidarup_jax.sensors import get_sensor, sparse_sensor
+
+FIXTURES = Path(__file__).parent / "fixtures" / "lidar"
+KITTI = sorted((FIXTURES / "kitti_hdl64e").glob("*.bin"))
+NUSCENES = next((FIXTURES / "nuscenes_hdl32e").glob("*.pcd.bin"))
+
+
+def micro_params():
+    from lidarup_jax.model import init_params
+
+    config = dataclasses.replace(
+        load_config("c"),
+        name="micro-cloud",
+        image=ImageSpec(height=64, width=64),
+        model=ModelConfig(base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1, attention_levels=(False, True),
+                          num_groups=4, num_heads=2),
+    )
+    params = init_params(config, jax.random.key(0))
+    return params.replace(weights=jax.tree_util.tree_map(
+        lambda w: w + 0.01 * jax.numpy.cos(jax.numpy.arange(w.size).reshape(w.shape)), params.weights))
+
+
+@pytest.fixture(scope="module")
+def params():
+    return micro_params()
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory, params):
+    from lidarup_jax.checkpoint import save_checkpoint
+
+    path = tmp_path_factory.mktemp("ckpt") / "micro"
+    save_checkpoint(path, params, step=1, extra={"note": "random test weights"})
+    return path
+
+
+# ------------------------------------------------------------------------------ geometry
+
+
+def test_dense_grid_interleaves_the_real_beams():
+    s = get_sensor("hdl32e")
+    for r in (2, 3):
+        d = cloud.dense_sensor(s, r)
+        table, beams = elevation_table_deg(d), elevation_table_deg(s)
+        assert d.image_spec.height == 32 * r
+        np.testing.assert_allclose(table[::r], beams, atol=1e-12)
+        # rows between two beams lie strictly between them, evenly spaced
+        assert np.all(np.diff(table) < 0)
+        np.testing.assert_allclose(np.diff(table), (beams[1] - beams[0]) / r, atol=1e-9)
+        # the inverse of sensors.sparse_sensor
+        np.testing.assert_allclose(elevation_table_deg(sparse_sensor(d, r)), beams, atol=1e-12)
+    lin = get_sensor("hdl64e")
+    d = cloud.dense_sensor(lin, 2)
+    np.testing.assert_allclose(elevation_table_deg(d)[::2], elevation_table_deg(lin), atol=1e-12)
+
+
+def test_plan_geometry_auto_mode_and_ratio(ckpt):
+    from lidarup_jax.checkpoint import restore_params
+
+    config = restore_params(ckpt).config
+    g = cloud.plan_geometry(config, get_sensor("hdl32e"))
+    assert (g.mode, g.ratio, g.height) == ("sparse", 2, 64)
+    assert g.dense.image_spec.width == 64  # columns come from the model
+    g = cloud.plan_geometry(config, get_sensor("vlp16"))
+    assert (g.mode, g.ratio) == ("sparse", 4)
+    g = cloud.plan_geometry(config, get_sensor("hdl64e"))
+    assert (g.mode, g.ratio) == ("thin", config.eval_ratio)
+    with pytest.raises(GeometryError, match="--ratio 2"):
+        cloud.plan_geometry(config, get_sensor("hdl32e"), "sparse", 4)
+    with pytest.raises(GeometryError, match="--mode sparse --ratio 2"):
+        cloud.plan_geometry(config, get_sensor("hdl32e"), "thin", 2)
+
+
+def test_model_coords_replaced_only_for_a_foreign_grid(ckpt):
+    from lidarup_jax.checkpoint import restore_params
+    from lidarup_jax.projection import ray_angles
+
+    params = restore_params(ckpt)
+    same = cloud.plan_geometry(params.config, get_sensor("hdl64e"))
+    coords, replaced = cloud.model_coords(params, same.dense)
+    assert not replaced and coords is params.coords
+    other = cloud.plan_geometry(params.config, get_sensor("hdl32e"))
+    coords, replaced = cloud.model_coords(params, other.dense)
+    assert replaced
+    np.testing.assert_allclose(np.asarray(coords), ray_angles(other.dense))
+    assert params.replace(coords=coords).config == params.config
+
+
+def test_aggregate_samples_majority_mean_and_std():
+    from lidarup_jax.projection import normalize
+
+    spec = ImageSpec(height=1, width=3)
+    depth = np.array([[[10.0, 5.0, 7.0]], [[12.0, 0.0, 0.0]], [[0.0, 0.0, 9.0]]])  # 3 samples, 0 = no return
+    samples = normalize(depth, np.full_like(depth, 0.5), spec)
+    d, r, valid, std = cloud.aggregate_samples(samples, spec)
+    assert valid.tolist() == [[True, False, True]]  # pixel 1 has a return in only 1 of 3 samples
+    np.testing.assert_allclose(d[0, [0, 2]], [11.0, 8.0], rtol=1e-5)
+    np.testing.assert_allclose(std[0, [0, 2]], [1.0, 1.0], rtol=1e-4)
+    np.testing.assert_allclose(r[0, [0, 2]], 0.5, atol=1e-6)
+    assert d[0, 1] == 0 and std[0, 1] == 0
+
+
+# ------------------------------------------------------------------------------ upsample_points
+
+
+def test_upsample_points_sparse_keeps_every_point_and_flags_generated(params):
+    pts = read_points(NUSCENES)
+    out = cloud.upsample_points(params, pts, sensor="hdl32e", steps=2, samples=2)
+    n = pts.shape[0]
+    assert out.num_input == n
+    np.testing.assert_array_equal(out.points[:n], pts[:, :4])
+    assert not out.generated[:n].any() and out.generated[n:].all() and out.num_generated > 0
+    assert out.points.dtype == np.float32 and out.points.shape[1] == 4
+    assert np.all(out.uncertainty[:n] == 0) and np.all(out.uncertainty[n:] >= 0)
+    assert np.isfinite(out.points).all()
+
+
+def test_results_do_not_depend_on_batching(params):
+    """Scan i of a run gets the same cloud alone (index=i) as inside a batch of 2: the same noise, so
+    the same points up to float32 rounding (XLA compiles each batch shape on its own)."""
+    scans = [read_points(p) for p in KITTI[:2]]
+    geom = cloud.plan_geometry(params.config, get_sensor("hdl64e"), "thin", 4)
+    p, _ = cloud.prepare_model(params, geom)
+    key = jax.random.key(3)
+    both = cloud.upsample_clouds(p, scans, geom, steps=2, keys=cloud.scan_keys(key, [0, 1]))
+    for i, scan in enumerate(scans):
+        alone = cloud.upsample_points(params, scan, sensor="hdl64e", mode="thin", ratio=4, steps=2, key=key, index=i)
+        assert alone.points.shape == both[i].points.shape
+        np.testing.assert_array_equal(alone.generated, both[i].generated)
+        np.testing.assert_allclose(alone.points, both[i].points, rtol=1e-5, atol=1e-5)
+    assert not np.array_equal(both[0].depth_m, both[1].depth_m)
+
+
+def test_upsample_points_bad_input(params):
+    with pytest.raises(GeometryError, match="--ratio 2"):
+        cloud.upsample_points(params, read_points(NUSCENES), sensor="hdl32e", mode="sparse", ratio=4, steps=2)
+    bad = read_points(NUSCENES).copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        cloud.upsample_points(params, bad, sensor="hdl32e", steps=2)
+    with pytest.raises(ValueError, match="samples"):
+        cloud.upsample_points(params, read_points(NUSCENES), sensor="hdl32e", steps=2, samples=0)
+
+
+def test_cli_output_does_not_depend_on_batch_size(ckpt, tmp_path, monkeypatch):
+    monkeypatch.setenv("LIDARUP_COMPILE_CACHE", "off")
+    outs = {}
+    for batch in ("1", "2"):
+        out = tmp_path / f"b{batch}"
+        rc = cli.main(["upsample", *map(str, KITTI[:2]), "-o", str(out), "--checkpoint", str(ckpt), "--mode", "thin",
+                       "--ratio", "4", "--steps", "2", "--batch-size", batch, "--format", "ply", "--quiet"])
+        assert rc == 0
+        outs[batch] = {p.name: read_fields(p) for p in sorted(out.glob("*.ply"))}
+    assert sorted(outs["1"]) == sorted(outs["2"]) and len(outs["1"]) == 2
+    for name, fields in outs["1"].items():
+        for field, values in fields.items():  # same noise per file; float32 rounding of the batch shape only
+            np.testing.assert_allclose(values, outs["2"][name][field], rtol=1e-5, atol=1e-5, err_msg=f"{name}:{field}")
