@@ -146,7 +146,11 @@ class Sensor:
         """A sensor from a per-beam elevation table (e.g. Ouster metadata ``beam_altitude_angles``).
 
         ``elevations_deg`` may come in any order that is strictly monotonic; it is stored top
-        first (``azimuths_deg``, if given, is reordered the same way).
+        first (``azimuths_deg``, if given, is reordered the same way). Its image drops points
+        outside its beams' cells and outside [min_depth, max_depth] (``out_of_fov`` /
+        ``out_of_range`` = "drop"): R2DM's clamp / occlude rules belong to its own linear
+        projection, and on real sensors they would move stray returns onto the edge beams and
+        let the vehicle's own returns (< min_depth) blank pixels.
         """
         elev = np.asarray(elevations_deg, dtype=np.float64)
         if elev.ndim != 1 or elev.size < 1 or not np.all(np.isfinite(elev)):
@@ -171,6 +175,8 @@ class Sensor:
             beam_elevations_deg=tuple(float(e) for e in elev),
             min_depth=float(min_depth),
             max_depth=float(max_depth),
+            out_of_fov="drop",
+            out_of_range="drop",
         )
         return cls(
             name=name,

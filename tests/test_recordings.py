@@ -274,7 +274,8 @@ def test_replace_topic_and_output_matches_the_library(ckpt, cache, tmp_path):
     ref = cloud.upsample_clouds(params, [pts], geom, steps=2, keys=cloud.scan_keys(jax.random.key(0), [2]),
                                 rows=[31 - s[:, 4].astype(np.int64)])[0]
     b = fields_of(got[TOPIC][2][1])
-    np.testing.assert_allclose(np.stack([b["x"], b["y"], b["z"]], 1), ref.points[:, :3], atol=1e-5)
+    # same noise for message 2; the batch shapes differ (4 vs 1), so float32 rounding only
+    np.testing.assert_allclose(np.stack([b["x"], b["y"], b["z"]], 1), ref.points[:, :3], rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(b["generated"].astype(bool), ref.generated)
 
 

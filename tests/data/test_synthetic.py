@@ -147,7 +147,11 @@ def test_other_sensors_use_their_preset_beams(name):
     i = np.clip(np.searchsorted(table, elev), 1, table.size - 1)
     nearest = np.minimum(np.abs(elev - table[i - 1]), np.abs(elev - table[i]))
     assert nearest.max() < 0.1
-    # ... and every beam returns points (its own row of the sensor's image).
+    # ... and every beam that clears the recording car returns points (its own row of the image).
+    # The generic car body under the sensor (0.85 m below it, 2.2 m ahead) hides beams steeper
+    # than about -21 deg, as a real roof-mounted OS0 (+-45 deg) sees its own car.
     depth, _ = points_to_depth_reflectance(pts, sensor)
-    assert (depth > 0).mean(axis=1).min() > 0.05
+    clear = np.asarray(sensor.elevation_table_deg()) > -20.0
+    assert clear.sum() >= sensor.beams // 2
+    assert (depth[clear] > 0).mean(axis=1).min() > 0.05
     np.testing.assert_array_equal(synthetic_scan(1, sensor=sensor), pts)  # a Sensor works too
