@@ -20,19 +20,12 @@ from pathlib import Path
 
 
 def training_file_records(files) -> list[dict]:
-    """[{"path": as given, "sha256": hex digest of the file's bytes}] (provenance: lets a test
-    prove by content that no evaluation scan was trained on). Records already holding a hash
-    (e.g. from a run's summary.json) are kept as they are."""
-    import hashlib
+    """[{"path": as given, "sha256": hex digest of the file's bytes}] (`lidarup_jax.fit.file_records`).
+    Records already holding a hash (e.g. from a run's summary.json) are kept as they are."""
+    from lidarup_jax.fit import file_records
 
-    out = []
-    for f in files:
-        if isinstance(f, dict) and "sha256" in f:
-            out.append({"path": str(f["path"]), "sha256": str(f["sha256"])})
-            continue
-        path = f["path"] if isinstance(f, dict) else str(f)
-        out.append({"path": path, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()})
-    return out
+    return [{"path": str(f["path"]), "sha256": str(f["sha256"])} if isinstance(f, dict) and "sha256" in f
+            else file_records([f["path"] if isinstance(f, dict) else str(f)])[0] for f in files]
 
 
 def main(argv=None) -> int:

@@ -85,8 +85,31 @@ def _table(before: dict, after: dict, steps: int) -> str:
     return "\n".join(lines)
 
 
+def _train(args, start_config, init_from: str, scans, held_out, repeat: int) -> dict:
+    """`fit` from the `init_from` weights on `scans` (x `repeat`, + synthetic), in ``args.out``."""
+    import dataclasses
+
+    from experiments.train import training_pool
+    from lidarup_jax.checkpoint import CheckpointError
+    from lidarup_jax.fit import FitOptions, fit, with_train_overrides
+
+    config = with_train_overrides(start_config, steps=args.steps, batch_size=args.batch_size)
+    config = dataclasses.replace(config, train=dataclasses.replace(
+        config.train, learning_rate=args.learning_rate, checkpoint_every=args.checkpoint_every,
+        log_every=min(50, args.steps)))  # fmt: skip
+    pool, extra = training_pool(scans, repeat_real=repeat, mix_synthetic=args.mix_synthetic, seed=args.seed)
+    names = ", ".join(Path(f).name for f in held_out.files[:4]) + (" ..." if len(held_out) > 4 else "")
+    description = f"{len(scans)} .bin scans under {Path(args.data_dir)} ({len(held_out)} held out: {names}){extra}"
+    try:
+        return fit(config, pool, args.out, seed=args.seed, init_from=init_from, held_out=held_out,
+                   description=description, options=FitOptions(eval_scans=0, progress=not args.quiet))  # fmt: skip
+    except CheckpointError as exc:
+        raise SystemExit(f"error: {exc}")
+    except (FloatingPointError, ValueError) as exc:
+        raise SystemExit(str(exc))
+
+
 def run(args) -> dict:
-    from experiments import train as train_mod
     from lidarup_jax.checkpoint import CheckpointError, restore_params
     from lidarup_jax.checkpoint import default_checkpoint_path
     from lidarup_jax.data.sources import BinDirectorySource
@@ -117,14 +140,9 @@ def run(args) -> dict:
 
     before = _score(start, held_out, ratio, args.eval_steps, args.seed, not args.quiet)
     repeat = args.repeat_real or max(1, round(max(args.mix_synthetic, 1) / n_train))
-    train_args = train_mod.build_parser().parse_args([
-        "--init-from", init_from, "--data-dir", str(root), "--holdout", str(args.holdout),
-        "--workdir", str(out), "--steps", str(args.steps), "--learning-rate", str(args.learning_rate),
-        "--mix-synthetic", str(args.mix_synthetic), "--repeat-real", str(repeat),
-        "--checkpoint-every", str(args.checkpoint_every), "--seed", str(args.seed), "--eval-scans", "0",
-        "--log-every", str(min(50, args.steps)),
-    ] + (["--batch-size", str(args.batch_size)] if args.batch_size else []))  # fmt: skip
-    summary = train_mod.run(train_args)
+    summary = _train(args, start.config, init_from, scans.subset(range(n_train)), held_out, repeat)
+    if "stopped_by_signal" in summary:  # preempted: the checkpoint is saved, a rerun resumes
+        raise SystemExit(0)
     tuned = restore_params(out / "checkpoints")
     after = _score(tuned, held_out, ratio, args.eval_steps, args.seed, not args.quiet)
 

@@ -26,14 +26,15 @@ Bad input: `CaptureError` (a ValueError, one line) for an unreadable file, an un
 unsupported sensor model, or metadata that does not match the capture. A truncated capture
 yields every whole revolution it holds and then raises `TruncatedCaptureError` (a CaptureError)
 saying where it was cut, so a caller keeps what was decoded and still learns of the problem.
+
+``lidarup upsample CAPTURE.pcap`` is `lidarup_jax.apps.robotics.upsample_capture_command`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
-from typing import Iterator, Optional, Union
+from typing import Iterator
 
 import numpy as np
 
@@ -47,7 +48,6 @@ __all__ = [
     "capture_sensor",
     "read_capture",
     "velodyne_model",
-    "upsample_capture_command",
 ]
 
 PIP_HINT = 'pip install "lidarup-jax[pcap]"'
@@ -383,130 +383,3 @@ def read_capture(path, *, meta=None, sensor=None, min_coverage: float = 0.5) -> 
         yield from _read_ouster(path, meta, found, float(min_coverage))
     else:
         yield from _read_velodyne(path, found, float(min_coverage))
-
-
-# --------------------------------------------------------------------------------------------
-# `lidarup upsample capture.pcap` (called by lidarup_jax.cli)
-# --------------------------------------------------------------------------------------------
-
-
-def _batches(iterator, size: int):
-    """Lists of ``size`` items; a truncated capture first yields the revolutions read so far."""
-    batch = []
-    try:
-        for item in iterator:
-            batch.append(item)
-            if len(batch) == size:
-                yield batch
-                batch = []
-    except TruncatedCaptureError:
-        if batch:
-            yield batch
-        raise
-    if batch:
-        yield batch
-
-
-def upsample_capture_command(args) -> int:
-    """``lidarup upsample CAPTURE.pcap -o OUTDIR [--meta OS.json] ...``: every revolution is
-    upsampled and written as ``OUTDIR/<capture>_<index:06d>.<ext>`` (default ply, which holds
-    the ``generated`` flag), or into one bag/MCAP when ``-o`` ends with .mcap/.bag (needs
-    `lidarup_jax.recordings`). Exit status 0, 1 when the capture was truncated (the whole
-    revolutions are written), 2 for a bad capture or usage (nothing written)."""
-    import jax
-
-    from lidarup_jax import cli
-    from lidarup_jax.cloud import plan_geometry, prepare_model, upsample_clouds
-
-    captures = [p for p in args.inputs if is_capture(p)]
-    if len(captures) != len(args.inputs):
-        raise cli.CLIError("give either one capture (.pcap) or point-cloud files/folders, not both")
-    if len(captures) != 1:
-        raise cli.CLIError("upsample one capture (.pcap) per run")
-    path = Path(captures[0])
-    meta = getattr(args, "meta", None)
-    wanted = None if args.sensor in (None, "hdl64e") else args.sensor  # hdl64e: the CLI default
-    try:
-        sensor = capture_sensor(path, meta=meta, sensor=wanted)
-    except CaptureError as exc:
-        raise cli.CLIError(str(exc)) from None
-    out = Path(args.output)
-    to_recording = out.suffix.lower() in (".mcap", ".bag")
-    fmt = args.format or "ply"
-    if args.samples and fmt not in cli._HOLDS_FIELDS and not to_recording:
-        raise cli.CLIError(f"--samples adds a per-point 'uncertainty' field, which {fmt} files cannot hold; "
-                           "add --format ply, pcd, npz or las")
-    writer = None
-    if to_recording:  # a ROS 1 bag (.bag) or plain MCAP (.mcap) of PointCloud2 messages
-        from lidarup_jax import recordings
-
-        try:
-            recordings._need("writing ROS bags and MCAP files")
-        except recordings.RecordingError as exc:
-            raise cli.CLIError(str(exc)) from None
-        writer = recordings.open_writer
-    elif out.exists() and not out.is_dir():
-        raise cli.CLIError(f"-o {out} exists and is not a directory")
-    cli._positive("--steps", args.steps)
-    cli._positive("--batch-size", args.batch_size)
-    cli._positive("--samples", args.samples, 2)
-
-    params, ckpt_path = cli._load_model(args.checkpoint)
-    geom = plan_geometry(params.config, sensor, args.mode, args.ratio, checkpoint_name=f"checkpoint {ckpt_path}")
-    if args.report and geom.mode != "thin":
-        raise cli.CLIError("--report compares generated rows with the scan itself and needs --mode thin")
-    params, replaced = prepare_model(params, geom)
-    cli._notes(params.config, geom, replaced, args)
-    cli._enable_compile_cache(args.compile_cache)
-    if not args.quiet:
-        print(f"{cli.PROG}: {path}: {sensor.description}", file=sys.stderr)
-
-    base_key = jax.random.key(args.seed)
-    k = args.samples or 1
-    written, maes, base_maes = 0, [], []
-    sink = None
-    status = cli.EXIT_OK
-    try:
-        for batch in _batches(read_capture(path, meta=meta, sensor=wanted), args.batch_size):
-            if writer is not None and sink is None:
-                sink = writer(out, topic=f"/{sensor.name}/points_dense", frame_id=sensor.name,
-                              with_uncertainty=bool(args.samples))
-            elif writer is None:
-                out.mkdir(parents=True, exist_ok=True)  # only once a revolution decoded: nothing left on errors
-            keys = cli.scan_keys(base_key, [c.index for c in batch])
-            clouds = upsample_clouds(params, [c.points for c in batch], geom, steps=args.steps, samples=k,
-                                     keys=keys, pad_to=args.batch_size)
-            for cap, cloud in zip(batch, clouds):
-                label = f"{path}#{cap.index}"
-                if sink is not None:
-                    sink.write(cap.timestamp, cloud)
-                    line = f"{label} -> {out}: {cloud.points.shape[0]:,} points ({cloud.num_generated:,} generated)"
-                    mae = None
-                else:
-                    target = out / f"{path.stem}_{cap.index:06d}{cli._EXT[fmt]}"
-                    line, _, mae = cli._finish(label, target, fmt, cloud, geom, args)
-                written += 1
-                if mae is not None:
-                    maes.append(mae[0])
-                    base_maes.append(mae[1])
-                cli._say(f"{line}, t = {cap.timestamp:.6f} s", args.quiet)
-    except TruncatedCaptureError as exc:
-        print(f"{cli.PROG}: {exc}", file=sys.stderr)
-        status = cli.EXIT_FILES_FAILED
-    except CaptureError as exc:
-        print(f"{cli.PROG} upsample: error: {exc}", file=sys.stderr)
-        status = cli.EXIT_ERROR if written == 0 else cli.EXIT_FILES_FAILED
-    except BaseException:
-        if sink is not None:  # an unexpected failure: leave nothing half-written
-            sink.abort()
-            sink = None
-        raise
-    finally:
-        if sink is not None:  # every whole revolution read (also after a truncation) is kept
-            sink.close()
-    if not args.quiet:
-        print(f"{cli.PROG}: {written} revolution(s) of {path} written to {out}")
-        if maes:
-            print(f"{cli.PROG}: mean depth MAE of generated rows over {len(maes)} scan(s): {np.nanmean(maes):.3f} m "
-                  f"(bilinear interpolation: {np.nanmean(base_maes):.3f} m)")
-    return status

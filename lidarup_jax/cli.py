@@ -30,23 +30,34 @@ network sees the normalisation it was trained with; original points outside them
 written unchanged. Exit status: 0 when every file succeeded, 1 when some file failed (each is
 reported on one line and skipped), 2 for a usage, checkpoint or configuration error (one line on
 stderr, nothing written). Set ``LIDARUP_DEBUG=1`` to get tracebacks instead.
+
+This module holds the parser, the entry point and ``info`` / ``convert-r2dm``; the other
+sub-commands live in `lidarup_jax.apps` (files, recordings and captures, show).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import dataclasses
 import json
-import logging
 import os
 import sys
-import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-import numpy as np
-
+from lidarup_jax.apps.common import (  # noqa: F401 - re-exported: these lived here before lidarup_jax.apps
+    EXIT_ERROR,
+    EXIT_FILES_FAILED,
+    EXIT_OK,
+    OUTPUT_FORMATS,
+    PROG,
+    CLIError,
+    collect_inputs,
+    compile_cache_dir,
+    load_model,
+    one_line,
+    positive,
+    quiet_absl,
+)
 from lidarup_jax.checkpoint import default_checkpoint_path  # noqa: F401 - re-exported (it lived here)
 from lidarup_jax.cloud import (  # noqa: F401 - re-exported: these lived here before lidarup_jax.cloud
     Geometry,
@@ -66,12 +77,14 @@ from lidarup_jax.cloud import (  # noqa: F401 - re-exported: these lived here be
     scan_keys,
     upsample_clouds,
 )
+from lidarup_jax.viz import compose_dense_image  # noqa: F401 - re-exported (it lived here)
 
 __all__ = [
     "CLIError",
     "Geometry",
     "main",
     "build_parser",
+    "collect_inputs",
     "default_checkpoint_path",
     "dense_elevations_deg",
     "dense_sensor",
@@ -85,488 +98,38 @@ __all__ = [
     "compose_dense_image",
 ]
 
-PROG = "lidarup"
-EXIT_OK, EXIT_FILES_FAILED, EXIT_ERROR = 0, 1, 2
-OUTPUT_FORMATS = ("bin", "ply", "pcd", "npy", "npz", "las", "laz")
-_EXT = {"bin": ".bin", "ply": ".ply", "pcd": ".pcd", "npy": ".npy", "npz": ".npz", "las": ".las", "laz": ".laz"}
-_WRITE_FMT = {"bin": "kitti", "ply": "ply", "pcd": "pcd", "npy": "npy", "npz": "npz"}
-_DEFAULT_OUT = {"bin": "bin", "nuscenes": "bin", "pcd": "pcd", "ply": "ply", "npy": "npy", "npz": "npz"}
-_HOLDS_FIELDS = ("ply", "pcd", "npz", "las", "laz")
-
-
-class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
-
-
-def _one_line(text) -> str:
-    return " ".join(str(text).split())
-
 
 # --------------------------------------------------------------------------------------------
-# Default model
+# lidarup upsample / show: dispatch to lidarup_jax.apps
 # --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def _quiet_absl():
-    """Silence orbax/absl INFO and WARNING chatter (e.g. 'read only' notes) during restores."""
-    logger = logging.getLogger("absl")
-    old = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        logger.setLevel(old)
-
-
-def _load_model(checkpoint: Optional[str]):
-    """(ModelParams, path) from --checkpoint or the default model; CLIError on any problem."""
-    from lidarup_jax.checkpoint import restore_params
-
-    if checkpoint is None:
-        try:
-            path = default_checkpoint_path()
-        except FileNotFoundError as exc:
-            raise CLIError(str(exc)) from None
-    else:
-        path = Path(checkpoint)
-        if not path.exists():
-            raise CLIError(f"checkpoint {path} does not exist")
-        if not path.is_dir():
-            hint = " (an R2DM .pth? convert it first: lidarup convert-r2dm FILE.pth OUTDIR)" if path.suffix == ".pth" else ""
-            raise CLIError(f"checkpoint {path} is a file, expected a lidarup-jax checkpoint directory{hint}")
-    try:
-        with _quiet_absl():
-            params = restore_params(path)
-    except ValueError as exc:  # CheckpointError and config errors
-        raise CLIError(_one_line(exc)) from None
-    return params, path
-
-
-# --------------------------------------------------------------------------------------------
-# Inputs and outputs
-# --------------------------------------------------------------------------------------------
-
-
-def _strip_ext(name: str) -> str:
-    low = name.lower()
-    for ext in (".pcd.bin", ".bin", ".pcd", ".ply", ".npy", ".npz"):
-        if low.endswith(ext):
-            return name[: -len(ext)]
-    return Path(name).stem
-
-
-def _supported(path: Path) -> bool:
-    from lidarup_jax.data.formats import SUPPORTED_EXTENSIONS
-
-    low = path.name.lower()
-    return not path.name.startswith(".") and any(low.endswith(e) for e in SUPPORTED_EXTENSIONS)
-
-
-def collect_inputs(paths: Sequence[str], exclude: Optional[Path] = None):
-    """Expand files and directories (recursively, supported extensions, no hidden files).
-
-    Returns (items, problems): items are (path, name relative to its argument), problems are
-    one-line messages for arguments that do not exist or hold nothing to read.
-    """
-    items, problems = [], []
-    exclude = exclude.resolve() if exclude is not None else None
-    for arg in paths:
-        p = Path(arg)
-        if p.is_dir():
-            found = []
-            for f in sorted(p.rglob("*")):
-                if not f.is_file() or not _supported(f):
-                    continue
-                if exclude is not None and exclude in f.resolve().parents:
-                    continue
-                if any(part.startswith(".") for part in f.relative_to(p).parts):
-                    continue
-                found.append((f, f.relative_to(p)))
-            if not found:
-                problems.append(f"{p}: directory holds no point-cloud files (.bin, .pcd.bin, .pcd, .ply, .npy, .npz)")
-            items.extend(found)
-        elif p.exists():
-            items.append((p, Path(p.name)))
-        else:
-            problems.append(f"{p}: no such file or directory")
-    return items, problems
-
-
-def _plan_outputs(items, outdir: Path, fmt: Optional[str], samples: Optional[int]):
-    """[(input, output path, output format)] and problems (unknown extensions); CLIError for clashes."""
-    from lidarup_jax.data.formats import PointCloudFormatError, detect_format
-
-    plans, problems, seen = [], [], {}
-    inputs = {p.resolve() for p, _ in items}
-    for path, rel in items:
-        try:
-            in_fmt = detect_format(path)
-        except PointCloudFormatError as exc:
-            problems.append(str(exc))
-            continue
-        out_fmt = fmt or _DEFAULT_OUT[in_fmt]
-        if samples and out_fmt not in _HOLDS_FIELDS:
-            raise CLIError(
-                f"--samples adds a per-point 'uncertainty' field, which {out_fmt} files cannot hold "
-                f"(output of {path}); add --format ply, pcd or npz"
-            )
-        out = outdir / rel.parent / (_strip_ext(rel.name) + _EXT[out_fmt])
-        key = out.resolve()
-        if key in inputs:
-            raise CLIError(f"output {out} would overwrite the input {path}; choose another -o OUTDIR")
-        if key in seen:
-            raise CLIError(f"inputs {seen[key]} and {path} would both be written to {out}; upsample them into different folders")
-        seen[key] = path
-        plans.append((path, out, out_fmt))
-    return plans, problems
-
-
-def _problem_text(path, exc) -> str:
-    from lidarup_jax.data.formats import PointCloudFormatError
-
-    if isinstance(exc, PointCloudFormatError):
-        return _one_line(exc)
-    return _one_line(f"{path}: {exc}")
-
-
-def _skip(path, exc) -> None:
-    from tqdm import tqdm
-
-    tqdm.write(f"{PROG}: skipped {_problem_text(path, exc)}", file=sys.stderr)  # keeps a progress bar intact
-
-
-# --------------------------------------------------------------------------------------------
-# Compilation cache
-# --------------------------------------------------------------------------------------------
-
-
-def compile_cache_dir(arg: Optional[str], env=None) -> Optional[Path]:
-    """Where to keep JAX's persistent compilation cache: --compile-cache, else $LIDARUP_COMPILE_CACHE,
-    else $XDG_CACHE_HOME/lidarup-jax/xla (~/.cache/...); None for "off"."""
-    env = os.environ if env is None else env
-    value = arg if arg is not None else env.get("LIDARUP_COMPILE_CACHE")
-    if value is not None:
-        return None if value.strip().lower() in ("", "off", "none", "0", "no") else Path(value).expanduser()
-    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "lidarup-jax" / "xla"
-
-
-def _enable_compile_cache(arg: Optional[str]) -> None:
-    import jax
-
-    path = compile_cache_dir(arg)
-    if path is None or jax.config.jax_compilation_cache_dir:
-        return
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # an unwritable cache only costs compile time
-    jax.config.update("jax_compilation_cache_dir", str(path))
-
-
-# --------------------------------------------------------------------------------------------
-# lidarup upsample
-# --------------------------------------------------------------------------------------------
-
-
-def _positive(name, value, minimum=1):
-    if value is not None and value < minimum:
-        raise CLIError(f"{name} must be >= {minimum}, got {value}")
-
-
-def _get_sensor(name):
-    from lidarup_jax.sensors import get_sensor
-
-    try:
-        return get_sensor(name)
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
 
 
 def _cmd_upsample(args) -> int:
-    from lidarup_jax.captures import is_capture, upsample_capture_command
+    from lidarup_jax.captures import is_capture
 
     if any(is_capture(p) for p in args.inputs):  # Velodyne / Ouster .pcap: decoded into revolutions
+        from lidarup_jax.apps.robotics import upsample_capture_command
+
         return upsample_capture_command(args)
-    _positive("--steps", args.steps)
-    _positive("--ratio", args.ratio, 2)
-    _positive("--batch-size", args.batch_size)
-    _positive("--samples", args.samples, 2)
-    from lidarup_jax import recordings
+    positive("--steps", args.steps)
+    positive("--ratio", args.ratio, 2)
+    positive("--batch-size", args.batch_size)
+    positive("--samples", args.samples, 2)
+    from lidarup_jax.recordings import is_recording
 
-    if any(recordings.is_recording(p) for p in args.inputs):  # ROS bags / MCAP: recording in, recording out
-        return recordings.cli_upsample(args)
-    if args.report and args.mode == "sparse":
-        raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
-    sensor = _get_sensor(args.sensor)
-    outdir = Path(args.output)
-    if outdir.exists() and not outdir.is_dir():
-        raise CLIError(f"-o {outdir} exists and is not a directory")
-    items, problems = collect_inputs(args.inputs, exclude=outdir if outdir.exists() else None)
-    plans, more = _plan_outputs(items, outdir, args.format, args.samples)
-    problems += more
-    for text in problems:
-        print(f"{PROG}: skipped {text}", file=sys.stderr)
-    if not plans:
-        print(f"{PROG}: nothing to upsample", file=sys.stderr)
-        return EXIT_FILES_FAILED
+    if any(is_recording(p) for p in args.inputs):  # ROS bags / MCAP: recording in, recording out
+        from lidarup_jax.apps.robotics import upsample_recording_command
 
-    params, ckpt_path = _load_model(args.checkpoint)
-    geom = plan_geometry(params.config, sensor, args.mode, args.ratio, checkpoint_name=f"checkpoint {ckpt_path}")
-    if args.report and geom.mode != "thin":
-        raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
-    params, replaced = prepare_model(params, geom)
-    _notes(params.config, geom, replaced, args)
-    _enable_compile_cache(args.compile_cache)
-    outdir.mkdir(parents=True, exist_ok=True)
-    failed = _run_batches(plans, params, geom, args, failed=len(problems))
-    return EXIT_FILES_FAILED if failed else EXIT_OK
+        return upsample_recording_command(args)
+    from lidarup_jax.apps.upsample import upsample_files
 
-
-def _notes(config, geom: Geometry, replaced: bool, args) -> None:
-    if args.quiet:
-        return
-    masks = config.masks
-    if args.mode == "auto" or args.ratio is None:
-        src = geom.input.image_spec.height if geom.mode == "sparse" else geom.height // geom.ratio + (geom.height % geom.ratio > 0)
-        print(f"{PROG}: {geom.mode} mode, ratio {geom.ratio}: {src} -> {geom.height} rows "
-              f"({geom.dense.image_spec.width} columns)", file=sys.stderr)
-    if replaced:
-        print(
-            f"{PROG}: note: ray angles for the model set to the {geom.dense.name} grid "
-            f"({geom.height}x{geom.dense.image_spec.width}, {describe_table(geom.dense.image_spec)}); "
-            f"the model was trained on {describe_table(config.image)}",
-            file=sys.stderr,
-        )
-    if masks.unconditional:
-        print(f"{PROG}: note: {config.name!r} is an unconditional model; its upsampling may be poor", file=sys.stderr)
-    elif "upsample" in masks.families and geom.ratio not in masks.upsample_factors:
-        print(f"{PROG}: note: the model was trained for ratio(s) {list(masks.upsample_factors)}, running at {geom.ratio}",
-              file=sys.stderr)
-
-
-def _progress(total: int, quiet: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="scan", desc="upsampling", file=sys.stderr, disable=True if quiet else None,
-                dynamic_ncols=True)
-
-
-def _say(text: str, quiet: bool) -> None:
-    """A per-file line on stdout that does not break the progress bar (on stderr)."""
-    if quiet:
-        return
-    from tqdm import tqdm
-
-    tqdm.write(text, file=sys.stdout)
-
-
-def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
-    """Upsample and write every planned file; returns the number of failed files (incl. ``failed``).
-
-    File i of the run (in plan order) uses ``scan_keys(key(args.seed), [i])``: its output does
-    not depend on ``--batch-size``.
-    """
-    import jax
-
-    from lidarup_jax.data.formats import read_points
-
-    batch = min(args.batch_size, len(plans))
-    k = args.samples or 1
-    base_key = jax.random.key(args.seed)
-    written = points_out = 0
-    maes, base_maes = [], []
-    t_start = time.perf_counter()
-    t_sampling = 0.0
-    bar = _progress(len(plans), args.quiet)
-    try:
-        for b0 in range(0, len(plans), batch):
-            chunk = plans[b0 : b0 + batch]
-            loaded = []
-            for i, (path, out, fmt) in enumerate(chunk):
-                t0 = time.perf_counter()
-                try:
-                    pts = read_points(path)
-                    prepare_scan(pts, geom)  # validates the points before they join a batch
-                except (ValueError, OSError) as exc:
-                    _skip(path, exc)
-                    failed += 1
-                    continue
-                loaded.append((b0 + i, path, out, fmt, pts, time.perf_counter() - t0))
-            if loaded:
-                t0 = time.perf_counter()
-                try:
-                    keys = scan_keys(base_key, [item[0] for item in loaded])
-                    clouds = upsample_clouds(params, [item[4] for item in loaded], geom, steps=args.steps, samples=k,
-                                             keys=keys, pad_to=batch)  # constant batch shape: one compilation
-                except (ValueError, OSError) as exc:
-                    for item in loaded:
-                        _skip(item[1], exc)
-                    failed += len(loaded)
-                    bar.update(len(chunk))
-                    continue
-                dt = time.perf_counter() - t0
-                t_sampling += dt
-                for (_, path, out, fmt, _, t_io), cloud in zip(loaded, clouds):
-                    t0 = time.perf_counter()
-                    try:
-                        line, n_out, mae = _finish(path, out, fmt, cloud, geom, args)
-                    except (ValueError, OSError) as exc:
-                        _skip(path, exc)
-                        failed += 1
-                        continue
-                    written += 1
-                    points_out += n_out
-                    if mae is not None:
-                        maes.append(mae[0])
-                        base_maes.append(mae[1])
-                    secs = t_io + dt / len(loaded) + time.perf_counter() - t0
-                    _say(f"{line}, {secs:.2f} s", args.quiet)
-            bar.update(len(chunk))
-    finally:
-        bar.close()
-    total = time.perf_counter() - t_start
-    if not args.quiet:
-        summary = (f"{PROG}: {written} of {written + failed} file(s) written to {args.output} ({points_out:,} points), "
-                   f"{total:.1f} s; sampling {t_sampling:.1f} s ({args.steps} steps, batch {batch} x {k} sample(s), "
-                   "the first batch includes compilation)")
-        print(summary)
-        if maes:
-            print(f"{PROG}: mean depth MAE of generated rows over {len(maes)} scan(s): {np.nanmean(maes):.3f} m "
-                  f"(bilinear interpolation: {np.nanmean(base_maes):.3f} m)")
-    return failed
-
-
-def _finish(path, out: Path, fmt: str, cloud, geom: Geometry, args):
-    """Write one upsampled cloud; returns (the per-file line, points written, (ours, bilinear) MAE or None)."""
-    from lidarup_jax.data.formats import write_points
-
-    prep = cloud.prepared
-    extras = None
-    if fmt in _HOLDS_FIELDS:
-        extras = {"generated": cloud.generated.astype(np.uint8)}
-        if args.samples:
-            extras["uncertainty"] = cloud.uncertainty
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if fmt in ("las", "laz"):  # LAS 1.4 via laspy (lidarup_jax.data.las); generated/uncertainty as extra dims
-        from lidarup_jax.data.las import write_las
-
-        write_las(out, cloud.points, extra_fields=extras)
-    else:
-        write_points(out, cloud.points, fmt=_WRITE_FMT[fmt], extra_fields=extras)
-    unc = cloud.uncertainty[cloud.generated]
-    line = f"{path} -> {out}: {cloud.num_input:,} points in"
-    if geom.mode == "thin":
-        line += f" ({prep.kept.shape[0]:,} on kept beams)"
-    line += f", {cloud.points.shape[0]:,} out ({cloud.num_generated:,} generated"
-    if args.samples:
-        line += f", median uncertainty {float(np.median(unc)) if unc.size else 0.0:.2f} m"
-    line += ")"
-    mae = None
-    if args.report:
-        (m, n), b = report_maes(cloud.depth_m, cloud.reflectance, cloud.valid, prep.sparse, prep.truth, geom)
-        mae = (m, b)
-        line += f", depth MAE {m:.3f} m on {n:,} px (protocol 'masked'; bilinear {b:.3f} m)"
-    return line, cloud.points.shape[0], mae
-
-
-# --------------------------------------------------------------------------------------------
-# lidarup show
-# --------------------------------------------------------------------------------------------
-
-
-def _show_sensor(sensor, width: Optional[int]):
-    if width is None:
-        return sensor
-    spec = dataclasses.replace(sensor.image_spec, width=width)
-    return dataclasses.replace(sensor, image_spec=spec)
-
-
-def compose_dense_image(points: np.ndarray, generated, sensor, ratio: int) -> np.ndarray:
-    """Range image of an upsampled cloud on the dense grid of ``dense_sensor(sensor, ratio)``.
-
-    With a per-point ``generated`` flag (ply/pcd/npz outputs of ``lidarup upsample``), original
-    points are projected onto the sensor's own beams and placed on rows 0, r, 2r, ... and
-    generated points onto the dense grid's other rows: the image the model produced. (Re-projecting
-    real points onto the dense grid directly spills beams that deviate from the table by more
-    than a quarter spacing into the neighbouring rows.) Without flags: plain projection.
-    """
-    from lidarup_jax.projection import scan_to_image
-
-    dense = dense_sensor(sensor, ratio)
-    if generated is None or ratio == 1:
-        return scan_to_image(points, dense)
-    gen = np.asarray(generated).astype(bool)
-    img = scan_to_image(points[gen], dense)
-    known = scan_to_image(points[~gen], sensor)
-    img[::ratio] = known[: img[::ratio].shape[0]]
-    return img
+    return upsample_files(args)
 
 
 def _cmd_show(args) -> int:
-    if args.rerun:
-        from lidarup_jax.rerun_view import show_command
+    from lidarup_jax.apps.show import show_pngs, show_rerun
 
-        return show_command(args)
-    if not args.output:
-        raise CLIError("-o OUTDIR is required (or use --rerun for the interactive view)")
-    from lidarup_jax import viz
-    from lidarup_jax.data.formats import read_fields, read_points
-    from lidarup_jax.projection import scan_to_image
-
-    _positive("--ratio", args.ratio)
-    _positive("--width", args.width, 8)
-    if not args.files and not args.compare:
-        raise CLIError("nothing to show: give FILE(s) and/or --compare IN OUT")
-    base = _show_sensor(_get_sensor(args.sensor), args.width)
-    try:
-        dense = dense_sensor(base, args.ratio)
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
-    outdir = Path(args.output)
-    if outdir.exists() and not outdir.is_dir():
-        raise CLIError(f"-o {outdir} exists and is not a directory")
-    items, problems = collect_inputs(args.files)
-    for text in problems:
-        print(f"{PROG}: skipped {text}", file=sys.stderr)
-    failed = len(problems)
-    outdir.mkdir(parents=True, exist_ok=True)
-    grid = dense if args.ratio > 1 else base
-    for path, rel in items:
-        try:
-            pts = read_points(path)
-            img = compose_dense_image(pts, read_fields(path).get("generated"), base, args.ratio)
-            stem = outdir / rel.parent / _strip_ext(rel.name)
-            stem.parent.mkdir(parents=True, exist_ok=True)
-            name = rel.name
-            written = [
-                viz.save_figure(viz.range_image_panel({name: img}, grid, title=f"{path} on the {grid.name} grid"),
-                                f"{stem}_range.png"),
-                viz.save_figure(viz.bev_panel({name: pts}, extent=args.extent), f"{stem}_bev.png"),
-                viz.save_figure(viz.perspective_panel({name: pts}), f"{stem}_view.png"),
-            ]
-        except (ValueError, OSError) as exc:
-            _skip(path, exc)
-            failed += 1
-            continue
-        print(f"{path}: {pts.shape[0]:,} points -> " + ", ".join(str(w) for w in written))
-    if args.compare:
-        src, dst = (Path(p) for p in args.compare)
-        try:
-            a, b = read_points(src), read_points(dst)
-            names = (f"input ({base.name})", f"output ({grid.name})")
-            images = {names[0]: scan_to_image(a, base),
-                      names[1]: compose_dense_image(b, read_fields(dst).get("generated"), base, args.ratio)}
-            fig = viz.comparison_figure(images, {names[0]: base, names[1]: grid}, {names[0]: a, names[1]: b},
-                                        extent=args.extent, title=f"{src.name}  vs  {dst.name}")
-            target = viz.save_figure(fig, outdir / f"{_strip_ext(dst.name)}_compare.png")
-        except (ValueError, OSError) as exc:
-            _skip(f"--compare {src} {dst}", exc)
-            failed += 1
-        else:
-            print(f"{src} vs {dst}: {a.shape[0]:,} vs {b.shape[0]:,} points -> {target}")
-    return EXIT_FILES_FAILED if failed else EXIT_OK
+    return show_rerun(args) if args.rerun else show_pngs(args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -579,8 +142,8 @@ def _cmd_info(args) -> int:
     from lidarup_jax.config import config_to_dict
     from lidarup_jax.params import count_parameters
 
-    params, path = _load_model(args.checkpoint)
-    with _quiet_absl():
+    params, path = load_model(args.checkpoint)
+    with quiet_absl():
         meta = read_meta(path)
     cfg = params.config
     n = count_parameters(params)
@@ -611,16 +174,18 @@ def _blocks_text(m) -> str:
 
 
 def _cmd_convert(args) -> int:
-    from lidarup_jax import r2dm_import
+    from lidarup_jax.r2dm import convert_to_directory
 
     if not Path(args.checkpoint).is_file():
         raise CLIError(f"{args.checkpoint}: no such file")
-    argv = [args.checkpoint, args.outdir] + (["--weights"] if args.weights else []) + (["--conditional"] if args.conditional else [])
     try:
-        with _quiet_absl():
-            return int(r2dm_import.main(argv) or 0)
+        with quiet_absl():
+            summary = convert_to_directory(args.checkpoint, args.outdir, use_ema=not args.weights,
+                                           conditional=True if args.conditional else None)
     except (ValueError, OSError) as exc:
-        raise CLIError(_one_line(exc)) from None
+        raise CLIError(one_line(exc)) from None
+    print(summary)
+    return EXIT_OK
 
 
 # --------------------------------------------------------------------------------------------
@@ -632,7 +197,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors."""
 
     def error(self, message):
-        self.exit(EXIT_ERROR, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+        self.exit(EXIT_ERROR, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
 
 
 _UPSAMPLE_HELP = """\
@@ -753,7 +318,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return args.handler(args)
     except (CLIError, GeometryError) as exc:
-        print(f"{where}: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"{where}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         print(f"{where}: interrupted", file=sys.stderr)
@@ -767,7 +332,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except Exception as exc:  # noqa: BLE001 - one line for users; LIDARUP_DEBUG=1 for the traceback
         if os.environ.get("LIDARUP_DEBUG"):
             raise
-        print(f"{where}: error: {type(exc).__name__}: {_one_line(exc)} (set LIDARUP_DEBUG=1 for a traceback)",
+        print(f"{where}: error: {type(exc).__name__}: {one_line(exc)} (set LIDARUP_DEBUG=1 for a traceback)",
               file=sys.stderr)
         return EXIT_ERROR
 

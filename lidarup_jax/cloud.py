@@ -252,58 +252,12 @@ class Prepared:
     truth: Optional[np.ndarray]  # (H, W, 2) dense image of the scan itself (thin mode)
 
 
-def _check_rows(rows, n: int, height: int) -> np.ndarray:
-    r = np.asarray(rows)
-    if r.ndim != 1 or r.shape[0] != n:
-        raise ValueError(f"rows must have shape ({n},), one beam row per point; got {r.shape}")
-    if r.size and not (np.issubdtype(r.dtype, np.integer) or np.all(r == np.round(r))):
-        raise ValueError("rows must be integer beam rows")
-    r = r.astype(np.int64)
-    if r.size and (r.min() < 0 or r.max() >= height):
-        raise ValueError(f"rows must lie in [0, {height - 1}] (the image's rows); got [{r.min()}, {r.max()}]")
-    return r
-
-
 def scan_to_image_with_rows(points, sensor, rows) -> np.ndarray:
-    """(H, W, 2) normalised image of a scan whose beam row per point is given (e.g. a ring field).
+    """(H, W, 2) normalised image of a scan whose beam row per point is given (e.g. a ring field):
+    `lidarup_jax.projection.scan_to_image` with ``rows``; ``rows``: (N,) integers in [0, H)."""
+    from lidarup_jax.projection import scan_to_image
 
-    Like `lidarup_jax.projection.scan_to_image`, but row i of the image takes the points with
-    ``rows == i`` instead of the row their elevation falls in; columns, depth (distance from the
-    sensor origin), range limits and the nearest-point rule are the same (a pixel whose nearest
-    point is out of range stays empty). ``rows``: (N,) integers in [0, H).
-    """
-    from lidarup_jax.projection import _check_points, _normalised_reflectance, _resolve, normalize
-
-    spec, origin, offsets = _resolve(sensor)
-    pts, finite = _check_points(points, "error", check_reflectance=spec.reflectance_norm == "stored")
-    h, w = spec.height, spec.width
-    rows = _check_rows(rows, pts.shape[0], h)
-    xyz = pts[:, :3] - origin
-    dist = np.sqrt(np.sum(xyz * xyz, axis=1))
-    placed = dist > 0.0
-    in_range = placed & (dist >= spec.min_depth) & (dist <= spec.max_depth)
-    if spec.out_of_range == "drop":
-        placed &= in_range
-    azim = np.arctan2(xyz[:, 1], xyz[:, 0])
-    if offsets is not None:
-        azim = azim - np.deg2rad(offsets)[rows]
-    cols = np.mod(np.floor(np.mod((-azim / np.pi + 1.0) / 2.0, 1.0) * w).astype(np.int64), w)
-    idx = np.flatnonzero(placed)
-    pix = rows[idx] * w + cols[idx]
-    order = np.lexsort((idx, dist[idx], pix))  # by pixel, then nearest, then lowest index
-    pix_sorted = pix[order]
-    first = np.ones(pix_sorted.shape, dtype=bool)
-    first[1:] = pix_sorted[1:] != pix_sorted[:-1]
-    winner = idx[order][first]
-    index = np.full(h * w, -1, dtype=np.int64)
-    index[pix_sorted[first]] = np.where(in_range[winner], winner, -1)
-    index = index.reshape(h, w)
-    hit = index >= 0
-    depth = np.zeros((h, w), np.float32)
-    refl = np.zeros((h, w), np.float32)
-    depth[hit] = dist[index[hit]]
-    refl[hit] = _normalised_reflectance(pts[:, 3], in_range, spec)[index[hit]]
-    return normalize(depth, refl, spec)
+    return scan_to_image(points, sensor, rows=rows)
 
 
 def prepare_scan(points: np.ndarray, geom: Geometry, rows=None) -> Prepared:

@@ -423,6 +423,8 @@ def _paper(name: str, families: tuple[str, ...], factors: tuple[int, ...]) -> Co
 def _tiny() -> Config:
     return Config(
         name="tiny",
+        # our recipe projects as the shipped model was trained: out-of-FOV / out-of-range points dropped
+        image=ImageSpec(out_of_fov="drop", out_of_range="drop"),
         model=ModelConfig(
             base_channels=16,
             channel_multipliers=(1, 2, 4, 4),

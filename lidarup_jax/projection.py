@@ -217,9 +217,23 @@ def _check_points(points, nonfinite: str, check_reflectance: bool = True) -> tup
     return pts, finite
 
 
-def _project(points, spec: SpecLike, nonfinite: str):
+def _check_rows(rows, n: int, height: int) -> np.ndarray:
+    r = np.asarray(rows)
+    if r.ndim != 1 or r.shape[0] != n:
+        raise ValueError(f"rows must have shape ({n},), one beam row per point; got {r.shape}")
+    if r.size and not (np.issubdtype(r.dtype, np.integer) or np.all(r == np.round(r))):
+        raise ValueError("rows must be integer beam rows")
+    r = r.astype(np.int64)
+    if r.size and (r.min() < 0 or r.max() >= height):
+        raise ValueError(f"rows must lie in [0, {height - 1}] (the image's rows); got [{r.min()}, {r.max()}]")
+    return r
+
+
+def _project(points, spec: SpecLike, nonfinite: str, rows=None):
     """Pixel of every point under the spec's out_of_fov / out_of_range rules.
 
+    ``rows``: optional (N,) given beam row of every point (e.g. a ring field), used instead of
+    the row its elevation falls in (out_of_fov then does not apply).
     Returns rows (N,), cols (N,) int64 (-1 where the point enters no pixel), placed (N,) bool
     (the point enters the z-buffer), in_range (N,) bool, dist (N,) f64, pts (N, 4) f64.
     Kept points are ``placed & in_range``.
@@ -231,17 +245,20 @@ def _project(points, spec: SpecLike, nonfinite: str):
     dist = np.sqrt(np.sum(xyz * xyz, axis=1))
     placed = finite & (dist > 0.0)
     in_range = placed & (dist >= image_spec.min_depth) & (dist <= image_spec.max_depth)
-    safe = np.where(dist > 0.0, dist, 1.0)
-    elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / safe, -1.0, 1.0)))
-    if image_spec.beam_elevations_deg is None:
-        rows = np.floor((image_spec.elevation_top_deg - elev) / image_spec.fov_deg * h)
+    if rows is not None:
+        rows = _check_rows(rows, pts.shape[0], h)
     else:
-        ascending = row_edges_deg(image_spec)[::-1]
-        rows = h - np.searchsorted(ascending, elev, side="left")
-    if image_spec.out_of_fov == "clamp":
-        rows = np.clip(rows, 0, h - 1)
-    else:
-        placed &= (rows >= 0) & (rows < h)
+        safe = np.where(dist > 0.0, dist, 1.0)
+        elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / safe, -1.0, 1.0)))
+        if image_spec.beam_elevations_deg is None:
+            rows = np.floor((image_spec.elevation_top_deg - elev) / image_spec.fov_deg * h)
+        else:
+            ascending = row_edges_deg(image_spec)[::-1]
+            rows = h - np.searchsorted(ascending, elev, side="left")
+        if image_spec.out_of_fov == "clamp":
+            rows = np.clip(rows, 0, h - 1)
+        else:
+            placed &= (rows >= 0) & (rows < h)
     if image_spec.out_of_range == "drop":
         placed &= in_range
     rows = np.where(placed, rows, -1).astype(np.int64)
@@ -273,10 +290,10 @@ def pixel_indices(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "err
     return np.where(keep, rows, -1), np.where(keep, cols, -1), keep
 
 
-def _winners(points, spec: SpecLike, nonfinite: str):
+def _winners(points, spec: SpecLike, nonfinite: str, rows=None):
     """(H, W) index of each pixel's point (-1: empty), dist (N,), pts (N, 4), keep (N,)."""
     image_spec = as_image_spec(spec)
-    rows, cols, placed, keep, dist, pts = _project(points, spec, nonfinite)
+    rows, cols, placed, keep, dist, pts = _project(points, spec, nonfinite, rows)
     h, w = image_spec.height, image_spec.width
     idx = np.flatnonzero(placed)
     pix = rows[idx] * w + cols[idx]
@@ -310,13 +327,16 @@ def _normalised_reflectance(refl: np.ndarray, keep: np.ndarray, spec: ImageSpec)
     return (refl - lo) / (hi - lo)
 
 
-def points_to_depth_reflectance(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error"):
+def points_to_depth_reflectance(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error", rows=None):
     """Project a scan to depth and reflectance images.
 
     Args:
       points: (N, >=4) x, y, z [m], reflectance [0, 1] (columns beyond 4 ignored).
       spec: ImageSpec or Sensor.
       nonfinite: "error" (default) raises ValueError on NaN/inf points; "drop" ignores them.
+      rows: optional (N,) integer beam row of every point in [0, H) (e.g. from a ring field),
+        used instead of the row its elevation falls in; columns, depth, range limits and the
+        nearest-point rule are unchanged.
 
     Returns:
       depth: (H, W) float32 metres, distance from the projection centre, 0 = no point.
@@ -328,7 +348,7 @@ def points_to_depth_reflectance(points, spec: SpecLike = ImageSpec(), *, nonfini
       ValueError: wrong shape or dtype, NaN/inf (with nonfinite="error"), reflectance outside
         [0, 1] (with ``reflectance_norm="stored"``).
     """
-    index, dist, pts, keep = _winners(points, spec, nonfinite)
+    index, dist, pts, keep = _winners(points, spec, nonfinite, rows)
     hit = index >= 0
     depth = np.zeros(index.shape, dtype=np.float32)
     refl = np.zeros(index.shape, dtype=np.float32)
@@ -426,9 +446,9 @@ def denormalize(img, spec: SpecLike = ImageSpec(), *, threshold: Optional[float]
     return depth.astype(xp.float32), refl.astype(xp.float32), valid
 
 
-def scan_to_image(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error") -> np.ndarray:
+def scan_to_image(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error", rows=None) -> np.ndarray:
     """(N, >=4) scan -> (H, W, 2) float32 normalised image (see `points_to_depth_reflectance`)."""
-    depth, refl = points_to_depth_reflectance(points, spec, nonfinite=nonfinite)
+    depth, refl = points_to_depth_reflectance(points, spec, nonfinite=nonfinite, rows=rows)
     return normalize(depth, refl, spec)
 
 

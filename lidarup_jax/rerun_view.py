@@ -21,7 +21,8 @@ Every frame is one step of the ``scan`` timeline (and, when it has a time stamp,
   3D one (the recording's default blueprint).
 
 Needs the optional package ``rerun-sdk``: ``pip install "lidarup-jax[rerun]"`` (`RerunError`
-names the command when it is missing).
+names the command when it is missing). The command ``lidarup show --rerun`` is
+`lidarup_jax.apps.show.show_rerun`.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-__all__ = ["RerunError", "ViewFrame", "PIP_HINT", "ENTITIES", "record", "log_frames", "show_command"]
+__all__ = ["RerunError", "ViewFrame", "PIP_HINT", "ENTITIES", "record", "log_frames"]
 
 PIP_HINT = 'pip install "lidarup-jax[rerun]"'
 ENTITIES = ("world/input", "world/output/measured", "world/output/generated", "world/uncertainty",
@@ -88,8 +89,8 @@ def _viridis(values, top: float) -> np.ndarray:
 
 
 def _depth(points, sensor, generated=None, ratio: int = 1) -> np.ndarray:
-    from lidarup_jax.cli import compose_dense_image
     from lidarup_jax.projection import denormalize
+    from lidarup_jax.viz import compose_dense_image
 
     img = compose_dense_image(np.asarray(points, np.float32), generated, sensor, ratio)
     depth, _, valid = denormalize(img, sensor)
@@ -175,69 +176,3 @@ def record(frames: Sequence[ViewFrame], path=None, *, sensor="hdl64e", ratio: in
         tmp.unlink(missing_ok=True)
         raise
     return path
-
-
-def show_command(args) -> int:
-    """``lidarup show --rerun FILE... [--compare IN OUT] [-o view.rrd]`` (called by lidarup_jax.cli).
-
-    Files without a ``generated`` field are inputs, files with one outputs; the i-th input and
-    the i-th output are step i of the ``scan`` timeline. ``-o`` names the .rrd (a folder gets
-    ``view.rrd``); without ``-o`` the Rerun viewer is spawned.
-    """
-    import sys
-
-    from lidarup_jax import cli
-    from lidarup_jax.data.formats import read_fields, read_points
-
-    if not args.files and not args.compare:
-        raise cli.CLIError("nothing to show: give FILE(s) and/or --compare IN OUT")
-    cli._positive("--ratio", args.ratio)
-    items, problems = cli.collect_inputs(args.files)
-    if args.compare:
-        items += [(Path(p), Path(Path(p).name)) for p in args.compare]
-    inputs, outputs = [], []
-    failed = len(problems)
-    for text in problems:
-        print(f"{cli.PROG}: skipped {text}", file=sys.stderr)
-    for path, _ in items:
-        try:
-            pts = read_points(path)
-            fields = read_fields(path)
-        except (ValueError, OSError) as exc:
-            cli._skip(path, exc)
-            failed += 1
-            continue
-        if "generated" in fields:
-            outputs.append((path, pts, np.asarray(fields["generated"]).astype(bool), fields.get("uncertainty")))
-        else:
-            inputs.append((path, pts))
-    n = max(len(inputs), len(outputs))
-    if n == 0:
-        raise cli.CLIError("nothing could be read")
-    frames = []
-    for i in range(n):
-        inp = inputs[i] if i < len(inputs) else None
-        out = outputs[i] if i < len(outputs) else None
-        names = " | ".join(str(x[0]) for x in (inp, out) if x is not None)
-        frames.append(ViewFrame(
-            index=i,
-            input_points=None if inp is None else inp[1],
-            output_points=None if out is None else out[1],
-            generated=None if out is None else out[2],
-            uncertainty=None if out is None or out[3] is None else np.asarray(out[3], np.float32),
-            label=names,
-        ))
-    target = None
-    if args.output:
-        target = Path(args.output)
-        if target.suffix.lower() != ".rrd":
-            target.mkdir(parents=True, exist_ok=True)
-            target = target / "view.rrd"
-    sensor = cli._show_sensor(cli._get_sensor(args.sensor), args.width)
-    try:
-        written = record(frames, target, sensor=sensor, ratio=args.ratio)
-    except RerunError as exc:
-        raise cli.CLIError(str(exc)) from None
-    where = f"-> {written} (open it with: rerun {written})" if written else "-> the Rerun viewer"
-    print(f"{len(frames)} step(s): {len(inputs)} input(s), {len(outputs)} output(s) {where}")
-    return cli.EXIT_FILES_FAILED if failed else cli.EXIT_OK

@@ -39,6 +39,7 @@ __all__ = [
     "comparison_figure",
     "save_figure",
     "figure_to_array",
+    "compose_dense_image",
 ]
 
 DEPTH_CMAP = "turbo"
@@ -191,6 +192,28 @@ def range_image_rgb(img, spec, *, row_repeat: Optional[int] = None) -> np.ndarra
     rgb_r[~valid] = 0.0
     out = np.concatenate([np.repeat(rgb_d, rep, axis=0), np.repeat(rgb_r, rep, axis=0)], axis=0)
     return (out * 255.0 + 0.5).astype(np.uint8)
+
+
+def compose_dense_image(points: np.ndarray, generated, sensor, ratio: int) -> np.ndarray:
+    """(H_s * ratio, W, 2) range image of an upsampled cloud on ``dense_sensor(sensor, ratio)``'s grid.
+
+    With a per-point ``generated`` flag (ply/pcd/npz outputs of ``lidarup upsample``), original
+    points are projected onto the sensor's own beams and placed on rows 0, r, 2r, ... and
+    generated points onto the dense grid's other rows: the image the model produced. (Re-projecting
+    real points onto the dense grid directly spills beams that deviate from the table by more
+    than a quarter spacing into the neighbouring rows.) Without flags: plain projection.
+    """
+    from lidarup_jax.cloud import dense_sensor
+    from lidarup_jax.projection import scan_to_image
+
+    dense = dense_sensor(sensor, ratio)
+    if generated is None or ratio == 1:
+        return scan_to_image(points, dense)
+    gen = np.asarray(generated).astype(bool)
+    img = scan_to_image(points[gen], dense)
+    known = scan_to_image(points[~gen], sensor)
+    img[::ratio] = known[: img[::ratio].shape[0]]
+    return img
 
 
 def _points_cmap():

@@ -107,14 +107,28 @@ def test_conditional_sampler_replays_the_fork(fork, fork_params, steps):
     out, traj = np.asarray(out), np.asarray(traj)
     want = nhwc(fork[pre + "x_after_step"])
     assert traj.shape == want.shape
-    errs = [float(np.abs(traj[k] - want[k]).max()) for k in range(steps)]
-    assert all(e <= tol for e, tol in zip(errs, STEP_TOL[steps])), errs
+    # At the first step x0_hat = (x - sigma eps_hat) / alpha with alpha = 5.5e-4: on the 11 of
+    # 32,768 pixels that the clamp does not catch there, float32 rounding of the network output
+    # (~1e-6; PyTorch's own float32 run is 1.1e-3 off exact arithmetic at that step) is
+    # multiplied by sigma / alpha = 1,800, scaled by the step's alpha_s and carried on.
+    # Those pixels get that bound; every other pixel the limits above.
+    amplified = np.abs(nhwc(fork[pre + "x0_hat_clamped"][0])) < 1.0
+    assert 0 < amplified.sum() <= 16
+    (a_t, s_t), (a_s, _) = (diffusion.alpha_sigma(fork[pre + key][0, 0]) for key in ("log_snr_t", "log_snr_s"))
+    spread = 2e-6 * float(s_t / a_t * a_s)  # 2 steps: 2.6e-3 (lands at lambda = 0); 8 steps: 7.1e-4
+
+    def errors(ours, theirs, tol):
+        d = np.abs(ours - theirs)
+        return float(d[~amplified].max()), float(d[amplified].max()), tol
+
+    errs = [errors(traj[k], want[k], STEP_TOL[steps][k]) for k in range(steps)]
+    assert all(e <= tol and a <= max(tol, spread) for e, a, tol in errs), errs
     # the trajectory ends with the raw output (before the clamp), which leaves [-1, 1] here
-    raw_err = np.abs(traj[-1] - nhwc(fork[pre + "output"])).max()
-    assert raw_err <= STEP_TOL[steps][-1], raw_err  # measured 3.4e-5 (8 steps), 6.4e-4 (2 steps)
+    e, a, tol = errors(traj[-1], nhwc(fork[pre + "output"]), STEP_TOL[steps][-1])
+    assert e <= tol and a <= max(tol, spread), (e, a)  # measured (jax 0.10 / 0.12): 3.4e-5 / 6.1e-5 (8 steps); other pixels 2.1e-5 / 4.9e-5 and amplified ones 6.3e-4 / 1.4e-3 (2 steps)
     assert np.abs(traj[-1]).max() > 1.0 >= np.abs(out).max()
-    out_err = np.abs(out - nhwc(fork[pre + "output_clamped"])).max()
-    assert out_err <= STEP_TOL[steps][-1], out_err
+    e, a, tol = errors(out, nhwc(fork[pre + "output_clamped"]), STEP_TOL[steps][-1])
+    assert e <= tol and a <= max(tol, spread), (e, a)
     known = np.asarray(mask) == 0
     np.testing.assert_array_equal(out[known], np.asarray(x_known)[known])
 
