@@ -226,6 +226,8 @@ def progress(total: Optional[int], quiet: bool, unit: str = "scan"):
 def notes(config, geom: Geometry, replaced: bool, args) -> None:
     """The notes printed before upsampling: the chosen mode/ratio when picked automatically, a
     replaced ray-angle table, an unconditional model, a ratio the model was not trained for."""
+    from lidarup_jax.masks import upsample_factors_drawn
+
     if args.quiet:
         return
     masks = config.masks
@@ -242,8 +244,8 @@ def notes(config, geom: Geometry, replaced: bool, args) -> None:
         )
     if masks.unconditional:
         print(f"{PROG}: note: {config.name!r} is an unconditional model; its upsampling may be poor", file=sys.stderr)
-    elif "upsample" in masks.families and geom.ratio not in masks.upsample_factors:
-        print(f"{PROG}: note: the model was trained for ratio(s) {list(masks.upsample_factors)}, running at {geom.ratio}",
+    elif "upsample" in masks.families and geom.ratio not in upsample_factors_drawn(masks):
+        print(f"{PROG}: note: the model was trained for ratio(s) {list(upsample_factors_drawn(masks))}, running at {geom.ratio}",
               file=sys.stderr)
 
 
