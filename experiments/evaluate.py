@@ -318,7 +318,6 @@ def qualitative_figure(example: dict, results: dict, spec, ratio: int):
     """Input / baselines / ours (most steps) / R2DM / ground truth: range, reflectance and BEV."""
     import numpy as np
 
-    from lidarup_jax import viz
     from lidarup_jax.projection import image_to_points
     from lidarup_jax.sensors import sparse_spec
 

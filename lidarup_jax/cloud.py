@@ -274,19 +274,10 @@ def prepare_scan(points: np.ndarray, geom: Geometry, rows=None) -> Prepared:
     from lidarup_jax.projection import pixel_indices, scan_to_image, thin_rows
 
     if geom.mode == "sparse":
-        img = scan_to_image(points, geom.input) if rows is None else scan_to_image_with_rows(points, geom.input, rows)
+        img = scan_to_image(points, geom.input, rows=rows)
         return Prepared(img, np.asarray(points, np.float32), None)
-    if rows is None:
-        truth = scan_to_image(points, geom.dense)
-        prow, _, keep = pixel_indices(points, geom.dense)
-    else:
-        truth = scan_to_image_with_rows(points, geom.dense, rows)
-        prow = _check_rows(rows, np.asarray(points).shape[0], geom.height)
-        from lidarup_jax.projection import _resolve
-
-        spec, origin, _ = _resolve(geom.dense)
-        dist = np.linalg.norm(np.asarray(points, np.float64)[:, :3] - origin, axis=1)
-        keep = (dist > 0) & (dist >= spec.min_depth) & (dist <= spec.max_depth)  # every point has its row
+    truth = scan_to_image(points, geom.dense, rows=rows)
+    prow, _, keep = pixel_indices(points, geom.dense, rows=rows)
     kept = points[keep & (prow % geom.ratio == 0)]
     return Prepared(thin_rows(truth, geom.ratio), np.asarray(kept, np.float32), truth)
 

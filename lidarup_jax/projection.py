@@ -271,7 +271,7 @@ def _project(points, spec: SpecLike, nonfinite: str, rows=None):
     return rows, cols, placed, in_range & placed, dist, pts
 
 
-def pixel_indices(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error"):
+def pixel_indices(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "error", rows=None):
     """Pixel of every point.
 
     Args:
@@ -279,6 +279,8 @@ def pixel_indices(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "err
       spec: ImageSpec or Sensor.
       nonfinite: "error" (default: NaN/inf in the first four columns raise ValueError) or "drop"
         (such points are simply not kept).
+      rows: optional (N,) given beam row of every point (e.g. a ring field; see
+        `points_to_depth_reflectance`).
 
     Returns:
       rows, cols: (N,) int64, -1 for points that are not kept.
@@ -286,7 +288,7 @@ def pixel_indices(points, spec: SpecLike = ImageSpec(), *, nonfinite: str = "err
         inside the image's elevation span. A kept point may still be hidden by a nearer one
         (with ``out_of_range="occlude"`` also by a nearer out-of-range one).
     """
-    rows, cols, _, keep, _, _ = _project(points, spec, nonfinite)
+    rows, cols, _, keep, _, _ = _project(points, spec, nonfinite, rows)
     return np.where(keep, rows, -1), np.where(keep, cols, -1), keep
 
 

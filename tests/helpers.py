@@ -22,3 +22,23 @@ def micro_config(name: str = "c", **train_overrides) -> Config:
         model=ModelConfig(base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1, attention_levels=(False, True), num_groups=4, num_heads=2),
         train=train,
     )
+
+
+def micro_cli_params(name: str = "micro-cli", height: int = 64, attention: bool = True):
+    """A 64x64 micro model (64 rows: HDL-64E thinned, HDL-32E x2 or VLP-16 x4) for the command-line
+    and point-cloud tests, with the zero-initialised output layers given weights so that samples
+    depend on the noise."""
+    import jax
+
+    from lidarup_jax.model import init_params
+
+    config = dataclasses.replace(
+        load_config("c"),
+        name=name,
+        image=ImageSpec(height=height, width=64),
+        model=ModelConfig(base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1,
+                          attention_levels=(False, attention), num_groups=4, num_heads=2),
+    )
+    params = init_params(config, jax.random.key(0))
+    return params.replace(weights=jax.tree_util.tree_map(
+        lambda w: w + 0.01 * jax.numpy.cos(jax.numpy.arange(w.size).reshape(w.shape)), params.weights))

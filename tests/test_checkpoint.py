@@ -1,6 +1,5 @@
 """Orbax save/restore of model bundles and training state; damaged checkpoints."""
 
-import shutil
 
 import jax
 import numpy as np

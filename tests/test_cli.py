@@ -13,11 +13,12 @@ import jax
 import numpy as np
 import pytest
 
+from helpers import micro_cli_params
 from lidarup_jax import cli
 from lidarup_jax.config import ImageSpec, ModelConfig, load_config
 from lidarup_jax.data.formats import read_fields, read_points, write_points
-from lidarup_jax.projection import elevation_table_deg, pixel_indices
-from lidarup_jax.sensors import get_sensor, sparse_sensor
+from lidarup_jax.projection import pixel_indices
+from lidarup_jax.sensors import get_sensor
 
 FIXTURES = Path(__file__).parent / "fixtures" / "lidar"
 KITTI = sorted((FIXTURES / "kitti_hdl64e").glob("*.bin"))
@@ -36,19 +37,8 @@ def _no_compile_cache(monkeypatch):
 def ckpt(tmp_path_factory):
     """A 64x64 micro model (64 rows: HDL-64E thinned, or HDL-32E x2), saved with save_checkpoint."""
     from lidarup_jax.checkpoint import save_checkpoint
-    from lidarup_jax.model import init_params
 
-    config = dataclasses.replace(
-        load_config("c"),
-        name="micro-cli",
-        image=ImageSpec(height=64, width=64),
-        model=ModelConfig(base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1, attention_levels=(False, True),
-                          num_groups=4, num_heads=2),
-    )
-    params = init_params(config, jax.random.key(0))
-    # give the zero-initialised output layers weights, so samples depend on the noise
-    params = params.replace(weights=jax.tree_util.tree_map(
-        lambda w: w + 0.01 * jax.numpy.cos(jax.numpy.arange(w.size).reshape(w.shape)), params.weights))
+    params = micro_cli_params()
     path = tmp_path_factory.mktemp("ckpt") / "micro"
     save_checkpoint(path, params, step=7, extra={"note": "random test weights"})
     return path

@@ -1,16 +1,16 @@
 """Point clouds in, point clouds out (`lidarup_jax.cloud`): geometry planning, per-scan numerics,
 and `upsample_points` / `upsample_clouds` on real scans with a 64x64 micro model."""
 
-import dataclasses
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
+from helpers import micro_cli_params
 from lidarup_jax import cli, cloud
 from lidarup_jax.cloud import GeometryError
-from lidarup_jax.config import ImageSpec, ModelConfig, load_config
+from lidarup_jax.config import ImageSpec
 from lidarup_jax.data.formats import read_fields, read_points
 from lidarup_jax.projection import elevation_table_deg
 from lidarup_jax.sensors import get_sensor, sparse_sensor
@@ -20,24 +20,9 @@ KITTI = sorted((FIXTURES / "kitti_hdl64e").glob("*.bin"))
 NUSCENES = next((FIXTURES / "nuscenes_hdl32e").glob("*.pcd.bin"))
 
 
-def micro_params():
-    from lidarup_jax.model import init_params
-
-    config = dataclasses.replace(
-        load_config("c"),
-        name="micro-cloud",
-        image=ImageSpec(height=64, width=64),
-        model=ModelConfig(base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1, attention_levels=(False, True),
-                          num_groups=4, num_heads=2),
-    )
-    params = init_params(config, jax.random.key(0))
-    return params.replace(weights=jax.tree_util.tree_map(
-        lambda w: w + 0.01 * jax.numpy.cos(jax.numpy.arange(w.size).reshape(w.shape)), params.weights))
-
-
 @pytest.fixture(scope="module")
 def params():
-    return micro_params()
+    return micro_cli_params("micro-cloud")
 
 
 @pytest.fixture(scope="module")
@@ -170,3 +155,25 @@ def test_cli_output_does_not_depend_on_batch_size(ckpt, tmp_path, monkeypatch):
     for name, fields in outs["1"].items():
         for field, values in fields.items():  # same noise per file; float32 rounding of the batch shape only
             np.testing.assert_allclose(values, outs["2"][name][field], rtol=1e-5, atol=1e-5, err_msg=f"{name}:{field}")
+
+
+def test_prepare_scan_with_given_rows_matches_elevation_rows(params):
+    """Beam rows given per point (a ring field) reproduce the elevation projection when they agree
+    with it, in both modes; rows that disagree move the points."""
+    from lidarup_jax.projection import pixel_indices
+
+    pts = read_points(KITTI[0])
+    d = np.linalg.norm(pts[:, :3], axis=1)
+    for mode, sensor in (("thin", "hdl64e"), ("sparse", "hdl32e")):
+        geom = cloud.plan_geometry(params.config, get_sensor(sensor), mode)
+        grid = geom.dense if mode == "thin" else geom.input
+        rows, _, keep = pixel_indices(pts, grid)
+        sub = pts[keep & (d > 2.0) & (d < 70.0)]
+        rows = pixel_indices(sub, grid)[0]
+        a, b = cloud.prepare_scan(sub, geom), cloud.prepare_scan(sub, geom, rows=rows)
+        np.testing.assert_array_equal(a.sparse, b.sparse)
+        np.testing.assert_array_equal(a.kept, b.kept)
+        moved = cloud.prepare_scan(sub, geom, rows=np.zeros_like(rows))
+        assert not np.array_equal(moved.sparse, a.sparse)
+    with pytest.raises(ValueError, match="rows must"):
+        cloud.prepare_scan(sub, geom, rows=rows[:-1])

@@ -343,7 +343,7 @@ def test_prior_needs_conditional_training():
 
 
 def test_ignore_ray_drop_takes_invalid_truth_out_of_the_loss():
-    from lidarup_jax.config import DiffusionConfig, TrainConfig
+    from lidarup_jax.config import DiffusionConfig
     from lidarup_jax.projection import validity_threshold
 
     base_cfg = micro_config("c")
