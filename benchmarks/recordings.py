@@ -6,7 +6,7 @@
 Each size runs in a fresh process (peak RSS = that process's ``ru_maxrss``): it writes a bag of N
 PointCloud2 messages made from the real nuScenes HDL-32E sweep of the test fixtures (all 34,688
 points, x/y/z/intensity/ring, turned by a random angle and shifted by up to 0.5 m per message,
-plus a String message per cloud), then upsamples it with `lidarup_jax.recordings.upsample_recording`
+plus a String message per cloud), then upsamples it with `lidarup_jax.io.recordings.upsample_recording`
 and reads nothing back. Memory is bounded when the peak does not grow with N. Without
 ``--checkpoint`` a random 64x64 micro model (base 8) is used: it measures the recording pipeline
 (read, decode, project, write) plus a small sampler, not the paper's network.
@@ -15,6 +15,7 @@ and reads nothing back. Memory is bounded when the peak does not grow with N. Wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import resource
 import subprocess
@@ -24,7 +25,16 @@ import threading
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
+
+from lidarup_jax.cloud import plan_geometry, prepare_model
+from lidarup_jax.data.formats import read_fields
+from lidarup_jax.geometry.sensors import get_sensor
+from lidarup_jax.io.recordings import upsample_recording
+from lidarup_jax.model.checkpoint import restore_params
+from lidarup_jax.model.config import ImageSpec, ModelConfig, load_config
+from lidarup_jax.model.denoiser import init_params
 
 FIXTURE = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "lidar" / "nuscenes_hdl32e"
 
@@ -42,8 +52,6 @@ def write_bag(path: Path, n: int, seed: int = 0) -> int:
     from mcap.writer import Writer
     from rosbags.typesys import Stores, get_typestore
     from ruamel.yaml import YAML
-
-    from lidarup_jax.data.formats import read_fields
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     T = ts.types
@@ -97,12 +105,7 @@ def write_bag(path: Path, n: int, seed: int = 0) -> int:
 
 
 def _micro_params():
-    import dataclasses
 
-    import jax
-
-    from lidarup_jax.config import ImageSpec, ModelConfig, load_config
-    from lidarup_jax.model import init_params
 
     config = dataclasses.replace(
         load_config("c"), name="micro-bench", image=ImageSpec(height=64, width=64),
@@ -113,11 +116,6 @@ def _micro_params():
 
 def one(n: int, args) -> dict:
     """Write and upsample an n-message bag in this process; returns the measurements."""
-    import jax
-
-    from lidarup_jax.cloud import plan_geometry, prepare_model
-    from lidarup_jax.recordings import upsample_recording
-    from lidarup_jax.sensors import get_sensor
 
     jax.config.update("jax_compilation_cache_dir", None)
     with tempfile.TemporaryDirectory(dir=args.tmp) as tmp:
@@ -126,8 +124,6 @@ def one(n: int, args) -> dict:
         size = write_bag(src, n)
         t_write = time.perf_counter() - t0
         if args.checkpoint:
-            from lidarup_jax.checkpoint import restore_params
-
             params = restore_params(args.checkpoint)
         else:
             params = _micro_params()

@@ -8,7 +8,7 @@ Scans are KITTI-format ``.bin`` files or directories of them; SemanticKITTI ``.l
 beside a scan add the per-class table. Methods: nearest, bilinear, validity-aware linear
 (`fill`) and the model at ``--steps`` (sampling keys as `experiments.evaluate`, so the numbers
 match its ``masked`` protocol when pooled over the same scans). Writes ``OUT/analysis.md`` and
-``OUT/analysis.json`` (see `lidarup_jax.error_analysis`).
+``OUT/analysis.json`` (see `lidarup_jax.evaluation.error_analysis`).
 """
 
 from __future__ import annotations
@@ -17,6 +17,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+import numpy as np
+
+from lidarup_jax import evaluation
+from lidarup_jax.data.sources import read_scan
+from lidarup_jax.evaluation import error_analysis
+from lidarup_jax.evaluation.metrics import map_semantickitti_labels
+from lidarup_jax.geometry import projection
+from lidarup_jax.model.checkpoint import CheckpointError, default_checkpoint_path, restore_params
 
 
 def main(argv=None) -> int:
@@ -28,15 +37,6 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (as experiments.evaluate)")
     p.add_argument("--out", required=True, help="output directory")
     args = p.parse_args(argv)
-
-    import numpy as np
-
-    from lidarup_jax import error_analysis, evaluation, projection
-    from lidarup_jax.checkpoint import CheckpointError, restore_params
-    from lidarup_jax.checkpoint import default_checkpoint_path
-    from lidarup_jax.data.sources import read_scan
-    from lidarup_jax.metrics import map_semantickitti_labels
-
     ckpt = args.checkpoint or str(default_checkpoint_path())
     try:
         params = restore_params(ckpt)

@@ -30,15 +30,36 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+from tqdm import tqdm
+
+from lidarup_jax import evaluation
+from lidarup_jax.data import sources
+from lidarup_jax.evaluation import viz
+from lidarup_jax.evaluation.methods import METHODS
+from lidarup_jax.evaluation.settings import SYNTHETIC_SEED_OFFSET, EvalSettings
+from lidarup_jax.geometry.projection import image_to_points
+from lidarup_jax.geometry.sensors import get_sensor, sparse_spec
+from lidarup_jax.model.checkpoint import CheckpointError, restore_params
+from lidarup_jax.model.config import ImageSpec
+
 DEFAULT_STEPS = (1, 2, 4, 8)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command's arguments: models and scans, methods and sampling, metrics and output."""
     p = argparse.ArgumentParser(
         prog="python -m experiments.evaluate",
         description="Evaluate range-image upsampling under the 'seed' (authors' code) and 'masked' (paper's text) protocols.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    _add_inputs(p)
+    _add_methods(p)
+    _add_metrics_and_output(p)
+    return p
+
+
+def _add_inputs(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, help="conditional model (method 'ours'): a lidarup-jax checkpoint directory")
     p.add_argument("--r2dm-checkpoint", default=None, help="unconditional model (method 'r2dm', RePaint)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -51,12 +72,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", default=None, help="TFDS data dir for --dataset")
     p.add_argument("--split", default="test", help="TFDS split for --dataset")
     p.add_argument("--sensor", default="hdl64e", help="projection of raw scans when no checkpoint fixes the image size")
+    p.add_argument("--max-scans", type=int, default=None, help="evaluate at most this many scans (the first ones)")
+    p.add_argument("--skip-bad", action="store_true", help="leave out unreadable scans (counted) instead of stopping")
+
+
+def _add_methods(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed of sampling keys (and of --synthetic's scenes)")
     p.add_argument("--ratio", type=int, default=4, help="row upsampling factor (sparse input = rows 0, r, 2r, ...)")
     p.add_argument("--steps", type=int, nargs="+", default=list(DEFAULT_STEPS), help="sampling steps of 'ours' (one entry each)")
     p.add_argument("--methods", nargs="+", default=None,
                    help="methods in table order (default: nearest bilinear bicubic fill, plus ours / r2dm when their checkpoint is given)")  # fmt: skip
-    p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--batch-size", type=int, default=4, help="scans per sampler call (results do not depend on it)")
     p.add_argument("--samples", type=int, default=1, help="samples per scan for the uncertainty entries (>= 2 to enable)")
     p.add_argument("--filter-std", type=float, default=None,
@@ -64,18 +89,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repaint-steps", type=int, default=32, help="RePaint outer steps of 'r2dm'")
     p.add_argument("--resamples", type=int, default=10, help="RePaint resamples per step")
     p.add_argument("--jump", type=int, default=1, help="RePaint jump length")
-    p.add_argument("--max-scans", type=int, default=None, help="evaluate at most this many scans (the first ones)")
-    p.add_argument("--segmenter", default=None, help="module:function or file.py:function: img (B,H,W,2) -> labels (B,H,W)")
     p.add_argument("--domain", default="normalized", choices=("normalized", "metric_valid"), help="interpolation domain of the baselines")
+
+
+def _add_metrics_and_output(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--segmenter", default=None, help="module:function or file.py:function: img (B,H,W,2) -> labels (B,H,W)")
     p.add_argument("--no-point-metrics", action="store_true", help="skip Chamfer / voxel / F-score (KD-trees)")
     p.add_argument("--voxel-size", type=float, default=0.1, help="voxel size of the voxel scores [m]")
     p.add_argument("--fscore-tau", type=float, default=0.1, help="F-score distance threshold [m]")
     p.add_argument("--workers", type=int, default=1, help="threads for nearest-neighbour queries (-1: all cores)")
+    p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--figure-scans", type=int, default=3, help="qualitative panels for this many first scans")
     p.add_argument("--no-figures", action="store_true", help="write no PNG figures")
-    p.add_argument("--skip-bad", action="store_true", help="leave out unreadable scans (counted) instead of stopping")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p
 
 
 class _Fail(Exception):
@@ -83,8 +109,6 @@ class _Fail(Exception):
 
 
 def _restore(path, flag):
-    from lidarup_jax.checkpoint import CheckpointError, restore_params
-
     if not Path(path).exists():
         raise _Fail(f"{flag} {path}: no such checkpoint directory")
     try:
@@ -94,8 +118,6 @@ def _restore(path, flag):
 
 
 def _methods(args) -> tuple[str, ...]:
-    from lidarup_jax.evaluation import METHODS
-
     if args.methods is None:
         methods = ["nearest", "bilinear", "bicubic", "fill"]
         if args.checkpoint:
@@ -114,9 +136,6 @@ def _methods(args) -> tuple[str, ...]:
 
 
 def _build_source(args, spec, geometry):
-    from lidarup_jax.data import sources
-    from lidarup_jax.evaluation import SYNTHETIC_SEED_OFFSET
-
     on_error = "skip" if args.skip_bad else "raise"
     if args.synthetic is not None:
         if args.synthetic < 1:
@@ -148,7 +167,7 @@ def _build_source(args, spec, geometry):
     if args.data_dir is None:
         raise _Fail("--dataset needs --data-dir (where the TFDS dataset was prepared)")
     try:
-        from lidarup_jax.data.datasets import BUILDERS
+        from lidarup_jax.data.datasets import BUILDERS  # imports tensorflow_datasets: only for --dataset
 
         name = BUILDERS[args.dataset].name if args.dataset in BUILDERS else args.dataset
         src = sources.TfdsSource(name, args.data_dir, args.split, on_error=on_error)
@@ -159,10 +178,6 @@ def _build_source(args, spec, geometry):
 
 def prepare(args) -> dict:
     """Validate the arguments and load everything; raises _Fail with a one-line message."""
-    from lidarup_jax.config import ImageSpec
-    from lidarup_jax.evaluation import EvalSettings, load_segmenter
-    from lidarup_jax.sensors import get_sensor
-
     methods = _methods(args)
     for flag, value in (("--ratio", args.ratio), ("--batch-size", args.batch_size), ("--samples", args.samples)):
         if value < 1:
@@ -205,7 +220,7 @@ def prepare(args) -> dict:
     segmenter = None
     if args.segmenter:
         try:
-            segmenter = load_segmenter(args.segmenter, spec)
+            segmenter = evaluation.load_segmenter(args.segmenter, spec)
         except ValueError as exc:
             raise _Fail(f"--segmenter: {exc}") from exc
     source, description = _build_source(args, spec, geometry)
@@ -238,7 +253,7 @@ def _finite(v) -> bool:
 def steps_figure(results: dict, protocol: str):
     """Fig. 4 style: one subplot per metric; ours versus steps, baselines as horizontal lines,
     R2DM as a point at its number of network evaluations. Error metrics on a log axis."""
-    from matplotlib import ticker
+    from matplotlib import ticker  # figures only: --no-figures runs do not need matplotlib
     from matplotlib.figure import Figure
 
     methods = results["methods"]
@@ -316,11 +331,6 @@ def _display_name(name: str, info: dict) -> str:
 
 def qualitative_figure(example: dict, results: dict, spec, ratio: int):
     """Input / baselines / ours (most steps) / R2DM / ground truth: range, reflectance and BEV."""
-    import numpy as np
-
-    from lidarup_jax.projection import image_to_points
-    from lidarup_jax.sensors import sparse_spec
-
     methods = results["methods"]
     preds = example["preds"]
     chosen = [n for n, e in methods.items() if e["info"].get("group") == "interpolation"]
@@ -354,11 +364,8 @@ def _compose(images: dict, specs: dict, points: dict, *, title: str, reference: 
     """Range / reflectance rows (`viz.range_image_panel`) above a grid of bird's-eye views
     (`viz.bev_panel`, `per_row` clouds a row). Every view is recoloured to one height scale,
     the 1st-99th percentile of the `reference` cloud's z (the ground truth)."""
-    import numpy as np
-    from matplotlib.collections import PathCollection
+    from matplotlib.collections import PathCollection  # figures only (see steps_figure)
     from matplotlib.figure import Figure
-
-    from lidarup_jax import viz
 
     names = list(points)
     groups = [names[i:i + per_row] for i in range(0, len(names), per_row)]
@@ -382,9 +389,7 @@ def _compose(images: dict, specs: dict, points: dict, *, title: str, reference: 
 
 def write_figures(output, out_dir: Path, spec, ratio: int, log) -> list[Path]:
     try:
-        import matplotlib  # noqa: F401
-
-        from lidarup_jax import viz
+        import matplotlib  # noqa: F401 - figures only (see steps_figure)
     except ImportError:
         log("matplotlib is not installed: figures skipped (pip install matplotlib)")
         return []
@@ -408,10 +413,6 @@ def write_figures(output, out_dir: Path, spec, ratio: int, log) -> list[Path]:
 
 def run(args):
     """Evaluate as `args` says; returns (EvalOutput, {"json", "markdown", "figures"} paths)."""
-    from tqdm import tqdm
-
-    from lidarup_jax import evaluation
-
     def log(msg):
         tqdm.write(msg, file=sys.stderr)
 

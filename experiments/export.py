@@ -12,18 +12,20 @@ stored in the checkpoint's metadata (`lidarup info` prints it).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 
+from lidarup_jax.fitting.fit import file_records
+from lidarup_jax.model.checkpoint import CheckpointError, read_meta, restore_params, save_checkpoint
+
 
 def training_file_records(files) -> list[dict]:
-    """[{"path": as given, "sha256": hex digest of the file's bytes}] (`lidarup_jax.fit.file_records`).
+    """[{"path": as given, "sha256": hex digest of the file's bytes}] (`lidarup_jax.fitting.fit.file_records`).
     Records already holding a hash (e.g. from a run's summary.json) are kept as they are."""
-    from lidarup_jax.fit import file_records
-
     return [{"path": str(f["path"]), "sha256": str(f["sha256"])} if isinstance(f, dict) and "sha256" in f
             else file_records([f["path"] if isinstance(f, dict) else str(f)])[0] for f in files]
 
@@ -42,8 +44,6 @@ def main(argv=None) -> int:
                    help="reverse step stored as the exported model's default (default: the run's config)")  # fmt: skip
     args = p.parse_args(argv)
 
-    from lidarup_jax.checkpoint import CheckpointError, read_meta, restore_params, save_checkpoint
-
     ckpt_dir = Path(args.workdir) / "checkpoints"
     try:
         params = restore_params(ckpt_dir, args.step)
@@ -52,8 +52,6 @@ def main(argv=None) -> int:
         print(f"export: error: {exc}", file=sys.stderr)
         return 2
     if args.sampler is not None and args.sampler != params.config.diffusion.sampler:
-        import dataclasses
-
         diffusion = dataclasses.replace(params.config.diffusion, sampler=args.sampler)
         params = params.replace(config=dataclasses.replace(params.config, diffusion=diffusion))
     extra = {"note": args.note, "source_run": str(Path(args.workdir).name), "training_step": step}

@@ -24,17 +24,21 @@ The scans must fit the model's range-image geometry (the shipped model: HDL-64E-
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
+from experiments.common import experiment_parser, fit_or_exit, held_out_names, option_int
+from experiments.train import training_pool
+from lidarup_jax.data.sources import BinDirectorySource
+from lidarup_jax.evaluation import EvalSettings, evaluate, to_jsonable
+from lidarup_jax.fitting.fit import FitOptions, with_train_overrides
+from lidarup_jax.model.checkpoint import CheckpointError, default_checkpoint_path, restore_params
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.finetune",
-        description="Fine-tune a lidarup-jax model on a directory of dense scans and report before / after.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
+    p = experiment_parser("experiments.finetune", "Fine-tune a lidarup-jax model on a directory of dense scans and report before / after.")
     p.add_argument("--data-dir", required=True, help="directory of dense KITTI-format .bin scans")
     p.add_argument("--out", required=True, help="work directory: checkpoints, logs, finetune.md / .json")
     p.add_argument("--init-from", default=None, help="starting checkpoint (default: the shipped model)")
@@ -57,8 +61,6 @@ _TABLE_METHODS = ("nearest", "bilinear", "fill")
 
 def _score(params, source, ratio: int, steps: int, seed: int, progress: bool) -> dict:
     """Masked / seed depth and reflectance errors of `params` and the interpolations on `source`."""
-    from lidarup_jax.evaluation import EvalSettings, evaluate
-
     settings = EvalSettings(
         ratio=ratio, methods=_TABLE_METHODS + ("ours",), steps=(steps,), seed=seed, batch_size=2,
         point_metrics=False, example_scans=0,
@@ -87,33 +89,18 @@ def _table(before: dict, after: dict, steps: int) -> str:
 
 def _train(args, start_config, init_from: str, scans, held_out, repeat: int) -> dict:
     """`fit` from the `init_from` weights on `scans` (x `repeat`, + synthetic), in ``args.out``."""
-    import dataclasses
-
-    from experiments.train import training_pool
-    from lidarup_jax.checkpoint import CheckpointError
-    from lidarup_jax.fit import FitOptions, fit, with_train_overrides
 
     config = with_train_overrides(start_config, steps=args.steps, batch_size=args.batch_size)
     config = dataclasses.replace(config, train=dataclasses.replace(
         config.train, learning_rate=args.learning_rate, checkpoint_every=args.checkpoint_every,
         log_every=min(50, args.steps)))  # fmt: skip
     pool, extra = training_pool(scans, repeat_real=repeat, mix_synthetic=args.mix_synthetic, seed=args.seed)
-    names = ", ".join(Path(f).name for f in held_out.files[:4]) + (" ..." if len(held_out) > 4 else "")
-    description = f"{len(scans)} .bin scans under {Path(args.data_dir)} ({len(held_out)} held out: {names}){extra}"
-    try:
-        return fit(config, pool, args.out, seed=args.seed, init_from=init_from, held_out=held_out,
-                   description=description, options=FitOptions(eval_scans=0, progress=not args.quiet))  # fmt: skip
-    except CheckpointError as exc:
-        raise SystemExit(f"error: {exc}")
-    except (FloatingPointError, ValueError) as exc:
-        raise SystemExit(str(exc))
+    description = f"{len(scans)} .bin scans under {Path(args.data_dir)} ({len(held_out)} held out: {held_out_names(held_out.files)}){extra}"
+    return fit_or_exit(config, pool, args.out, seed=args.seed, init_from=init_from, held_out=held_out,
+                       description=description, options=FitOptions(eval_scans=0, progress=not args.quiet))  # fmt: skip
 
 
 def run(args) -> dict:
-    from lidarup_jax.checkpoint import CheckpointError, restore_params
-    from lidarup_jax.checkpoint import default_checkpoint_path
-    from lidarup_jax.data.sources import BinDirectorySource
-
     init_from = args.init_from or str(default_checkpoint_path())
     try:
         start = restore_params(init_from)
@@ -128,8 +115,7 @@ def run(args) -> dict:
         raise SystemExit(f"--data-dir {root}: {exc}")
     if not 0 < args.holdout < len(scans):
         raise SystemExit(f"--holdout {args.holdout}: need 0 < K < {len(scans)} (the number of scans under {root})")
-    if args.steps < 1:
-        raise SystemExit("--steps must be >= 1")
+    option_int(args.steps, "--steps")
     held_out = scans.subset(range(len(scans) - args.holdout, len(scans)))
     n_train = len(scans) - args.holdout
     ratio = args.ratio or start.config.eval_ratio
@@ -157,8 +143,6 @@ def run(args) -> dict:
     record = {"init_from": init_from, "data_dir": str(root), "held_out": [str(f) for f in held_out.files],
               "train_scans": n_train, "ratio": ratio, "eval_steps": args.eval_steps, "train": summary,
               "before": before, "after": after}  # fmt: skip
-    from lidarup_jax.evaluation import to_jsonable
-
     (out / "finetune.json").write_text(json.dumps(to_jsonable(record), indent=2))
     print(header + table)
     print(f"\nwrote {out / 'finetune.md'}; use it: lidarup upsample SCAN.bin -o out/ --checkpoint {out / 'checkpoints'}")

@@ -17,7 +17,7 @@ Examples::
 
 A run resumes from the latest checkpoint in --workdir. SIGTERM (preemption) saves a
 checkpoint before exiting. This script only parses the command line, applies its overrides
-to the config and picks the data source; the loop is `lidarup_jax.fit.fit`.
+to the config and picks the data source; the loop is `lidarup_jax.fitting.fit.fit`.
 """
 
 from __future__ import annotations
@@ -25,20 +25,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-from pathlib import Path
+
+from experiments.common import experiment_parser, fit_or_exit, held_out_names, option_int
+from lidarup_jax.data import sources
+from lidarup_jax.data.pipeline import augment_names
+from lidarup_jax.fitting import parallel
+from lidarup_jax.fitting.fit import FitOptions, adapt_init_weights, with_train_overrides
+from lidarup_jax.model.checkpoint import CheckpointError, restore_params
+from lidarup_jax.model.config import CONFIG_NAMES, load_config
 
 DATASETS = ("synthetic", "bin", "kitti360", "kitti_raw", "semantickitti", "synlidar")
 _CACHE_MAX_SCANS = 4096  # .bin directories up to this size are projected once and kept in memory (512 KiB per scan)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from lidarup_jax.config import CONFIG_NAMES
-
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.train",
-        description="Train a conditional diffusion model for LiDAR range-image upsampling.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
+    p = experiment_parser("experiments.train", "Train a conditional diffusion model for LiDAR range-image upsampling.")
     p.add_argument("--config", default=None,
                    help=f"configuration name ({', '.join(CONFIG_NAMES)}) or a .json config file "
                    "(default: tiny, or the --init-from checkpoint's own config)")  # fmt: skip
@@ -85,9 +86,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _override_train(config, args):
     """The config with the command line's training overrides (--steps, --augment, --precision, ...)."""
-    from lidarup_jax.data.pipeline import augment_names
-    from lidarup_jax.fit import with_train_overrides
-
     if getattr(args, "precision", None) is not None and args.precision != config.model.compute_dtype:
         config = dataclasses.replace(config, model=dataclasses.replace(config.model, compute_dtype=args.precision))
     changes = {}
@@ -96,11 +94,8 @@ def _override_train(config, args):
             changes["augment"] = augment_names(args.augment)
         except ValueError as exc:
             raise SystemExit(f"--augment: {exc}")
-    if args.steps is not None and args.steps < 1:
-        raise SystemExit("--steps must be >= 1")
-    if args.batch_size is not None and args.batch_size < 1:
-        raise SystemExit("--batch-size must be >= 1")
-    config = with_train_overrides(config, steps=args.steps, batch_size=args.batch_size)
+    steps, batch_size = option_int(args.steps, "--steps"), option_int(args.batch_size, "--batch-size")
+    config = with_train_overrides(config, steps=steps, batch_size=batch_size)
     for field_name, value in (
         ("learning_rate", args.learning_rate),
         ("checkpoint_every", args.checkpoint_every),
@@ -114,8 +109,6 @@ def _override_train(config, args):
 def training_pool(scans, *, repeat_real: int = 1, mix_synthetic: int = 0, seed: int = 0):
     """(source, description suffix): real `scans` (a BinDirectorySource; kept in memory when
     small), each repeated `repeat_real` times, plus `mix_synthetic` built-in synthetic scans."""
-    from lidarup_jax.data import sources
-
     train = sources.CachedSource(scans) if len(scans) <= _CACHE_MAX_SCANS else scans
     if repeat_real <= 1 and mix_synthetic <= 0:
         return train, ""
@@ -129,8 +122,6 @@ def training_pool(scans, *, repeat_real: int = 1, mix_synthetic: int = 0, seed: 
 
 def build_source(args, config):
     """The training source and a description (and a held-out eval source or None)."""
-    from lidarup_jax.data import sources
-
     on_error = "skip" if args.skip_bad else "raise"
     dataset = args.dataset or ("bin" if args.data_dir else "synthetic")
     if dataset != "bin" and (args.holdout or args.mix_synthetic or args.repeat_real != 1):
@@ -152,8 +143,7 @@ def build_source(args, config):
             src = src.subset(range(n_train))
         description = f"{len(src)} .bin scans under {args.data_dir}"
         if held_out is not None:
-            names = ", ".join(Path(f).name for f in held_out.files[:4]) + (" ..." if len(held_out) > 4 else "")
-            description += f" ({len(held_out)} held out: {names})"
+            description += f" ({len(held_out)} held out: {held_out_names(held_out.files)})"
         train, extra = training_pool(src, repeat_real=args.repeat_real, mix_synthetic=args.mix_synthetic, seed=args.seed)
         return train, description + extra, held_out
     src = sources.TfdsSource(dataset, args.data_dir, "train", on_error=on_error)
@@ -169,10 +159,6 @@ def build_source(args, config):
 def _resolve_config(args):
     """--config (default tiny, or the --init-from checkpoint's own config) with the command
     line's overrides, checked against the --init-from weights."""
-    from lidarup_jax.checkpoint import CheckpointError, restore_params
-    from lidarup_jax.config import load_config
-    from lidarup_jax.fit import adapt_init_weights
-
     init_params = None
     if args.init_from is not None:
         try:
@@ -193,22 +179,16 @@ def _resolve_config(args):
 
 
 def run(args) -> dict:
-    """Train as the command line says (`lidarup_jax.fit.fit`); errors become one-line exits."""
-    from lidarup_jax import parallel
-    from lidarup_jax.checkpoint import CheckpointError
-    from lidarup_jax.fit import FitOptions, fit
-
+    """Train as the command line says (`lidarup_jax.fitting.fit.fit`); errors become one-line exits."""
     config = _resolve_config(args)
     parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
     source, description, held_out = build_source(args, config)
     try:
         options = FitOptions(num_threads=args.num_threads, eval_scans=args.eval_scans, eval_steps=args.eval_steps)
-        return fit(config, source, args.workdir or f"runs/{config.name}", seed=args.seed, init_from=args.init_from,
-                   held_out=held_out, description=description, options=options)  # fmt: skip
-    except CheckpointError as exc:
-        raise SystemExit(f"error: {exc}")
-    except (FloatingPointError, ValueError) as exc:
+    except ValueError as exc:
         raise SystemExit(str(exc))
+    return fit_or_exit(config, source, args.workdir or f"runs/{config.name}", seed=args.seed, init_from=args.init_from,
+                       held_out=held_out, description=description, options=options)  # fmt: skip
 
 
 def main(argv=None) -> int:

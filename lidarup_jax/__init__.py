@@ -12,26 +12,30 @@ Names are imported lazily so that `import lidarup_jax` stays cheap.
 
 from importlib import import_module
 
+from lidarup_jax import _compat
+
+_compat.install()  # the pre-layout module names (lidarup_jax.sampling, ...) keep working
+
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "load_config": "lidarup_jax.config",
-    "Config": "lidarup_jax.config",
-    "CONFIG_NAMES": "lidarup_jax.config",
-    "ModelParams": "lidarup_jax.params",
-    "count_parameters": "lidarup_jax.params",
-    "init_params": "lidarup_jax.model",
-    "denoise": "lidarup_jax.model",
-    "upsample": "lidarup_jax.sampling",
-    "inpaint": "lidarup_jax.sampling",
-    "repaint": "lidarup_jax.sampling",
-    "save_checkpoint": "lidarup_jax.checkpoint",
-    "restore_params": "lidarup_jax.checkpoint",
-    "CheckpointError": "lidarup_jax.checkpoint",
-    "default_checkpoint_path": "lidarup_jax.checkpoint",
+    "load_config": "lidarup_jax.model.config",
+    "Config": "lidarup_jax.model.config",
+    "CONFIG_NAMES": "lidarup_jax.model.config",
+    "ModelParams": "lidarup_jax.model.params",
+    "count_parameters": "lidarup_jax.model.params",
+    "init_params": "lidarup_jax.model.denoiser",
+    "denoise": "lidarup_jax.model.denoiser",
+    "upsample": "lidarup_jax.diffusion.sampling",
+    "inpaint": "lidarup_jax.diffusion.sampling",
+    "repaint": "lidarup_jax.diffusion.sampling",
+    "save_checkpoint": "lidarup_jax.model.checkpoint",
+    "restore_params": "lidarup_jax.model.checkpoint",
+    "CheckpointError": "lidarup_jax.model.checkpoint",
+    "default_checkpoint_path": "lidarup_jax.model.checkpoint",
     "upsample_points": "lidarup_jax.cloud",
-    "scan_to_image": "lidarup_jax.projection",
-    "image_to_points": "lidarup_jax.projection",
+    "scan_to_image": "lidarup_jax.geometry.projection",
+    "image_to_points": "lidarup_jax.geometry.projection",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

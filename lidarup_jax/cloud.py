@@ -22,9 +22,10 @@ has rows, thin when it has as many):
   kept and the others generated, for evaluation against the scan itself. The points on kept
   rows are kept.
 
-Randomness: scan i of a run uses the key ``per_sample_keys(key, ...)[i]`` (= fold_in(key, i))
-and its sample j ``fold_in(that key, j)`` (`lidarup_jax.sampling.upsample_samples`), so a result
-depends only on (key, i, j): never on how scans are batched.
+Randomness: scan i of a run uses the key ``scan_keys(key, [i])`` (= fold_in(key, i)) and its
+sample j ``fold_in(that key, j)`` (`lidarup_jax.diffusion.keys`, the one derivation the sampler and
+the evaluation use too), so a result depends only on (key, i, j): never on how scans are batched.
+`scan_keys` is re-exported here.
 
 Range images use the model's depth limits so the network sees the normalisation it was trained
 with. Errors in geometry planning raise `GeometryError` (a ValueError with a one-line hint).
@@ -35,7 +36,23 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional, Sequence
 
+import jax.numpy as jnp
 import numpy as np
+
+from lidarup_jax.checks import positive_int
+from lidarup_jax.diffusion.keys import scan_keys
+from lidarup_jax.diffusion.sampling import upsample_samples
+from lidarup_jax.diffusion.summary import summarize_samples
+from lidarup_jax.geometry.projection import (
+    elevation_table_deg,
+    pixel_indices,
+    ray_angles,
+    row_edges_deg,
+    row_is_kept,
+    scan_to_image,
+    thin_rows,
+)
+from lidarup_jax.geometry.sensors import get_sensor, sparse_sensor
 
 __all__ = [
     "GeometryError",
@@ -56,7 +73,6 @@ __all__ = [
     "scan_keys",
     "upsample_clouds",
     "upsample_points",
-    "report_maes",
 ]
 
 
@@ -91,16 +107,11 @@ def dense_sensor(sensor, ratio: int):
 
     A linear table stays linear (height * r, same span: row k*r has beam k's angle); a per-beam
     table gets `dense_elevations_deg`. Width, range limits and origin are unchanged. This is the
-    inverse of `lidarup_jax.sensors.sparse_sensor`: ``sparse_sensor(dense_sensor(s, r), r)`` has
+    inverse of `lidarup_jax.geometry.sensors.sparse_sensor`: ``sparse_sensor(dense_sensor(s, r), r)`` has
     the beams of ``s``.
     """
-    from lidarup_jax.projection import row_edges_deg
-    from lidarup_jax.sensors import get_sensor
-
     sensor = get_sensor(sensor)
-    r = int(ratio)
-    if r < 1:
-        raise ValueError(f"ratio must be >= 1, got {ratio!r}")
+    r = positive_int(ratio, "ratio", where="dense_sensor")
     if r == 1:
         return sensor
     if sensor.beam_azimuths_deg is not None:
@@ -161,8 +172,6 @@ def plan_geometry(config, sensor, mode: str = "auto", ratio: Optional[int] = Non
     when it has as many. ``ratio=None``: sparse -> model rows / beams; thin -> the config's
     ``eval_ratio``. Raises GeometryError (one line, with a hint) when the model's rows do not fit.
     """
-    from lidarup_jax.sensors import sparse_sensor
-
     mspec = config.image
     fitted = _fit_to_model(sensor, mspec)
     beams = fitted.image_spec.height
@@ -216,10 +225,6 @@ def plan_geometry(config, sensor, mode: str = "auto", ratio: Optional[int] = Non
 def model_coords(params, dense):
     """(coords, replaced): the checkpoint's table when ``dense`` is the grid the model was trained
     on (same size and elevation table), else ``ray_angles(dense)`` (H, W, 2) radians."""
-    import jax.numpy as jnp
-
-    from lidarup_jax.projection import elevation_table_deg, ray_angles
-
     mspec = params.config.image
     dspec = dense.image_spec
     same = (
@@ -233,8 +238,6 @@ def model_coords(params, dense):
 
 
 def describe_table(spec) -> str:
-    from lidarup_jax.projection import elevation_table_deg
-
     e = elevation_table_deg(spec)
     kind = "linear" if spec.beam_elevations_deg is None else "per-beam"
     return f"{e[0]:+.2f}..{e[-1]:+.2f} deg {kind}"
@@ -254,9 +257,7 @@ class Prepared:
 
 def scan_to_image_with_rows(points, sensor, rows) -> np.ndarray:
     """(H, W, 2) normalised image of a scan whose beam row per point is given (e.g. a ring field):
-    `lidarup_jax.projection.scan_to_image` with ``rows``; ``rows``: (N,) integers in [0, H)."""
-    from lidarup_jax.projection import scan_to_image
-
+    `lidarup_jax.geometry.projection.scan_to_image` with ``rows``; ``rows``: (N,) integers in [0, H)."""
     return scan_to_image(points, sensor, rows=rows)
 
 
@@ -271,14 +272,12 @@ def prepare_scan(points: np.ndarray, geom: Geometry, rows=None) -> Prepared:
     projected onto (sparse: the sensor's H_s beams; thin: the dense H rows), e.g. from a ring
     field (`scan_to_image_with_rows`); default (None): the row from each point's elevation.
     """
-    from lidarup_jax.projection import pixel_indices, scan_to_image, thin_rows
-
     if geom.mode == "sparse":
         img = scan_to_image(points, geom.input, rows=rows)
         return Prepared(img, np.asarray(points, np.float32), None)
     truth = scan_to_image(points, geom.dense, rows=rows)
     prow, _, keep = pixel_indices(points, geom.dense, rows=rows)
-    kept = points[keep & (prow % geom.ratio == 0)]
+    kept = points[keep & row_is_kept(prow, geom.ratio)]
     return Prepared(thin_rows(truth, geom.ratio), np.asarray(kept, np.float32), truth)
 
 
@@ -287,23 +286,10 @@ def aggregate_samples(samples: np.ndarray, spec):
 
     A pixel is valid when more than half of the samples return a point there; its depth [m] and
     reflectance are the means over those samples and ``std`` their depth standard deviation [m]
-    (0 for K = 1).
+    (0 for K = 1): `lidarup_jax.diffusion.summary.summarize_samples` with ``rule="majority"``.
     """
-    from lidarup_jax.projection import denormalize
-
-    depth, refl, valid = (np.asarray(a) for a in denormalize(np.asarray(samples), spec))
-    k = depth.shape[0]
-    count = valid.sum(axis=0)
-    ok = 2 * count > k
-    n = np.maximum(count, 1).astype(np.float64)
-    d = np.where(valid, depth, 0.0).astype(np.float64)
-    mean_d = d.sum(axis=0) / n
-    mean_r = np.where(valid, refl, 0.0).sum(axis=0) / n
-    var = (np.where(valid, (depth - mean_d[None]) ** 2, 0.0)).sum(axis=0) / n
-    std = np.sqrt(np.maximum(var, 0.0))
-    z = np.zeros_like(mean_d)
-    return (np.where(ok, mean_d, z).astype(np.float32), np.where(ok, mean_r, z).astype(np.float32), ok,
-            np.where(ok, std, z).astype(np.float32))
+    out = summarize_samples(samples, spec, rule="majority")
+    return out["depth_m"], out["reflectance"], out["valid"], out["depth_std_m"]
 
 
 def pixel_centre_directions(sensor) -> np.ndarray:
@@ -314,8 +300,6 @@ def pixel_centre_directions(sensor) -> np.ndarray:
     angle table `ray_angles` uses cell *edges*, R2DM's convention; points placed there land on
     the edge and re-project into a neighbouring pixel about half of the time.)
     """
-    from lidarup_jax.projection import row_edges_deg
-
     spec = sensor.image_spec
     if spec.beam_elevations_deg is not None:
         elev = np.asarray(spec.beam_elevations_deg, np.float64)
@@ -339,34 +323,12 @@ def generated_points(depth, refl, valid, std, geom: Geometry):
     (`pixel_centre_directions`), so the cloud re-projects onto the same grid pixel for pixel.
     """
     spec = geom.dense.image_spec
-    gen = valid & (np.arange(spec.height)[:, None] % geom.ratio != 0)
+    gen = valid & ~row_is_kept(spec.height, geom.ratio)[:, None]
     dirs = pixel_centre_directions(geom.dense)[gen]
     origin = np.asarray(getattr(geom.dense, "origin_m", (0.0, 0.0, 0.0)), np.float64)
     xyz = origin + depth[gen].astype(np.float64)[:, None] * dirs
     pts = np.concatenate([xyz, np.clip(refl[gen], 0.0, 1.0)[:, None]], axis=1).astype(np.float32)
     return pts, std[gen].astype(np.float32)
-
-
-def _masked_depth_mae(pred_img, truth_img, geom: Geometry):
-    """(depth MAE [m], pixels) under the evaluation protocol 'masked' (`lidarup_jax.metrics`):
-    generated rows whose ground truth is valid; an empty prediction there counts as 0 m."""
-    from lidarup_jax.metrics import image_errors
-
-    spec = geom.dense.image_spec
-    mask = np.broadcast_to((np.arange(spec.height) % geom.ratio != 0)[:, None], truth_img.shape[:2])
-    m = image_errors(np.asarray(pred_img)[None], np.asarray(truth_img)[None], mask[None], spec, protocol="masked")
-    return float(m["masked/depth_mae_m"]), int(m["masked/num_pixels"])
-
-
-def report_maes(depth, refl, valid, sparse, truth_img, geom: Geometry):
-    """(ours, bilinear) masked depth MAE, the same numbers `experiments.evaluate` reports."""
-    from lidarup_jax.baselines import interpolate_rows
-    from lidarup_jax.projection import normalize
-
-    spec = geom.dense.image_spec
-    ours = normalize(np.where(valid, depth, 0.0), np.where(valid, refl, 0.0), spec)
-    bilinear = np.asarray(interpolate_rows(np.asarray(sparse)[None], geom.ratio, "bilinear"))[0, : spec.height]
-    return _masked_depth_mae(ours, truth_img, geom), _masked_depth_mae(bilinear, truth_img, geom)[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,33 +373,6 @@ def prepare_model(params, geom: Geometry):
     return params.replace(coords=coords), replaced
 
 
-def scan_keys(key, indices: Sequence[int]):
-    """(len(indices),) keys for scans ``indices`` of a run: scan i uses
-    ``lidarup_jax.sampling.per_sample_keys(key, n)[i]``, whatever the batch it is in."""
-    import jax.numpy as jnp
-
-    idx = np.asarray(indices, np.int64).reshape(-1)
-    if idx.size == 0:
-        raise ValueError("scan_keys: no scan indices")
-    if np.any(idx < 0):
-        raise ValueError("scan_keys: scan indices must be >= 0")
-    if np.any(idx >= 2**31):
-        raise ValueError("scan_keys: scan indices must be < 2**31")
-    # fold_in(key, i) for the given indices only: the shape is (len(indices),) whatever the indices,
-    # so a long run (a recording) compiles this once instead of once per batch (the range 0..max
-    # grew with every batch: ~0.6 s and ~7 MB of compiled code per call)
-    import jax
-
-    from lidarup_jax.sampling import _default_key
-
-    base = _default_key(key)
-    if not jnp.issubdtype(base.dtype, jax.dtypes.prng_key):  # legacy uint32 key data (2,)
-        base = jax.random.wrap_key_data(jnp.asarray(base, jnp.uint32))
-    if base.ndim != 0:
-        raise ValueError(f"scan_keys: need one key for the run, got a key array of shape {base.shape}")
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx, jnp.int32))
-
-
 def _finish_cloud(prep: Prepared, num_input: int, samples: np.ndarray, geom: Geometry) -> UpsampledCloud:
     depth, refl, valid, std = aggregate_samples(samples, geom.dense.image_spec)
     gen, unc = generated_points(depth, refl, valid, std, geom)
@@ -472,14 +407,9 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
     Returns:
       B `UpsampledCloud`s. Raises ValueError for bad points (shape, NaN/inf, range).
     """
-    import jax
-
-    from lidarup_jax.sampling import upsample_samples
-
     if not clouds:
         raise ValueError("upsample_clouds: no scans")
-    if isinstance(samples, bool) or int(samples) != samples or samples < 1:
-        raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    samples = positive_int(samples, "samples", where="upsample_clouds")
     if rows is None:
         rows = [None] * len(clouds)
     if len(rows) != len(clouds):
@@ -487,14 +417,14 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
     preps = [prepare_scan(np.asarray(c), geom, r) for c, r in zip(clouds, rows)]
     b = len(preps)
     if keys is None:
-        keys = scan_keys(jax.random.key(0), range(b))
+        keys = scan_keys(None, range(b))
     if getattr(keys, "ndim", 0) != 1 or keys.shape[0] != b:
         raise ValueError(f"upsample_clouds: need one key per scan ({b}), got {getattr(keys, 'shape', None)}")
     x = np.stack([p.sparse for p in preps])
     if pad_to is not None and pad_to > b:
         x = np.concatenate([x, np.repeat(x[-1:], pad_to - b, axis=0)])
-        keys = jax.numpy.concatenate([keys, jax.numpy.repeat(keys[-1:], pad_to - b, axis=0)])
-    out = np.asarray(upsample_samples(params, x, steps=steps, num_samples=int(samples), key=keys, ratio=geom.ratio))
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad_to - b, axis=0)])
+    out = np.asarray(upsample_samples(params, x, steps=steps, num_samples=samples, key=keys, ratio=geom.ratio))
     return [_finish_cloud(p, np.asarray(c).shape[0], out[:, i], geom) for i, (p, c) in enumerate(zip(preps, clouds))]
 
 
@@ -505,7 +435,7 @@ def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, step
     Args:
       params: model bundle (`restore_params`).
       points: (N, >=4) float32 x, y, z [m], reflectance in [0, 1].
-      sensor: a `lidarup_jax.sensors.Sensor` or preset name ("hdl64e", "hdl32e", "vlp16", ...).
+      sensor: a `lidarup_jax.geometry.sensors.Sensor` or preset name ("hdl64e", "hdl32e", "vlp16", ...).
       ratio, mode: see `plan_geometry` and the module docstring.
       steps: reverse steps; samples: K samples (mean + depth spread).
       key: PRNG key of the run (default key 0); index: this scan's index in the run, so that
@@ -514,11 +444,7 @@ def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, step
       An `UpsampledCloud`. Raises GeometryError when the sensor does not fit the model and
       ValueError for bad points.
     """
-    import jax
-
-    from lidarup_jax.sensors import get_sensor
-
     geom = plan_geometry(params.config, get_sensor(sensor), mode, ratio)
     params, _ = prepare_model(params, geom)
-    keys = scan_keys(jax.random.key(0) if key is None else key, [index])
+    keys = scan_keys(key, [index])  # key None: the default key 0
     return upsample_clouds(params, [points], geom, steps=steps, samples=samples, keys=keys)[0]

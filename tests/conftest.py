@@ -8,7 +8,7 @@ from helpers import micro_config
 
 @pytest.fixture(scope="session")
 def micro_params():
-    from lidarup_jax.model import init_params
+    from lidarup_jax.model.denoiser import init_params
 
     params = init_params(micro_config("c"), jax.random.key(0))
     # Give the zero-initialised output layers weights so samples depend on the network.

@@ -3,7 +3,7 @@
 import dataclasses
 from pathlib import Path
 
-from lidarup_jax.config import Config, ImageSpec, ModelConfig, TrainConfig, load_config
+from lidarup_jax.model.config import Config, ImageSpec, ModelConfig, TrainConfig, load_config
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -30,7 +30,7 @@ def micro_cli_params(name: str = "micro-cli", height: int = 64, attention: bool 
     depend on the noise."""
     import jax
 
-    from lidarup_jax.model import init_params
+    from lidarup_jax.model.denoiser import init_params
 
     config = dataclasses.replace(
         load_config("c"),

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from helpers import micro_cli_params
-from lidarup_jax import cli, cloud
+from lidarup_jax import cloud
+from lidarup_jax.apps import cli
 from lidarup_jax.cloud import GeometryError
-from lidarup_jax.config import ImageSpec
+from lidarup_jax.model.config import ImageSpec
 from lidarup_jax.data.formats import read_fields, read_points
-from lidarup_jax.projection import elevation_table_deg
-from lidarup_jax.sensors import get_sensor, sparse_sensor
+from lidarup_jax.geometry.projection import elevation_table_deg
+from lidarup_jax.geometry.sensors import get_sensor, sparse_sensor
 
 FIXTURES = Path(__file__).parent / "fixtures" / "lidar"
 KITTI = sorted((FIXTURES / "kitti_hdl64e").glob("*.bin"))
@@ -27,7 +28,7 @@ def params():
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory, params):
-    from lidarup_jax.checkpoint import save_checkpoint
+    from lidarup_jax.model.checkpoint import save_checkpoint
 
     path = tmp_path_factory.mktemp("ckpt") / "micro"
     save_checkpoint(path, params, step=1, extra={"note": "random test weights"})
@@ -55,7 +56,7 @@ def test_dense_grid_interleaves_the_real_beams():
 
 
 def test_plan_geometry_auto_mode_and_ratio(ckpt):
-    from lidarup_jax.checkpoint import restore_params
+    from lidarup_jax.model.checkpoint import restore_params
 
     config = restore_params(ckpt).config
     g = cloud.plan_geometry(config, get_sensor("hdl32e"))
@@ -72,8 +73,8 @@ def test_plan_geometry_auto_mode_and_ratio(ckpt):
 
 
 def test_model_coords_replaced_only_for_a_foreign_grid(ckpt):
-    from lidarup_jax.checkpoint import restore_params
-    from lidarup_jax.projection import ray_angles
+    from lidarup_jax.model.checkpoint import restore_params
+    from lidarup_jax.geometry.projection import ray_angles
 
     params = restore_params(ckpt)
     same = cloud.plan_geometry(params.config, get_sensor("hdl64e"))
@@ -87,7 +88,7 @@ def test_model_coords_replaced_only_for_a_foreign_grid(ckpt):
 
 
 def test_aggregate_samples_majority_mean_and_std():
-    from lidarup_jax.projection import normalize
+    from lidarup_jax.geometry.projection import normalize
 
     spec = ImageSpec(height=1, width=3)
     depth = np.array([[[10.0, 5.0, 7.0]], [[12.0, 0.0, 0.0]], [[0.0, 0.0, 9.0]]])  # 3 samples, 0 = no return
@@ -160,7 +161,7 @@ def test_cli_output_does_not_depend_on_batch_size(ckpt, tmp_path, monkeypatch):
 def test_prepare_scan_with_given_rows_matches_elevation_rows(params):
     """Beam rows given per point (a ring field) reproduce the elevation projection when they agree
     with it, in both modes; rows that disagree move the points."""
-    from lidarup_jax.projection import pixel_indices
+    from lidarup_jax.geometry.projection import pixel_indices
 
     pts = read_points(KITTI[0])
     d = np.linalg.norm(pts[:, :3], axis=1)

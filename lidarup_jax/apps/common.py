@@ -1,9 +1,9 @@
 """What the ``lidarup`` sub-commands share: one-line errors, model and sensor lookup, the
 compilation cache, input discovery, per-file output and the progress / note lines.
 
-CLI side only: `lidarup_jax.cli` and the command modules of `lidarup_jax.apps` import this; the
-library modules (`lidarup_jax.cloud`, `lidarup_jax.recordings`, `lidarup_jax.captures`,
-`lidarup_jax.rerun_view`) never do.
+CLI side only: `lidarup_jax.apps.cli` and the command modules of `lidarup_jax.apps` import this; the
+library modules (`lidarup_jax.cloud`, `lidarup_jax.io.recordings`, `lidarup_jax.io.captures`,
+`lidarup_jax.io.rerun_view`) never do.
 """
 
 from __future__ import annotations
@@ -16,10 +16,20 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+import jax
 import numpy as np
+from tqdm import tqdm
 
-from lidarup_jax.checkpoint import default_checkpoint_path
-from lidarup_jax.cloud import Geometry, describe_table, report_maes
+from lidarup_jax.checks import positive_int
+from lidarup_jax.cloud import Geometry, describe_table, plan_geometry, prepare_model
+from lidarup_jax.data.formats import SUPPORTED_EXTENSIONS, PointCloudFormatError, write_points
+from lidarup_jax.data.las import write_las
+from lidarup_jax.diffusion.masks import upsample_factors_drawn
+from lidarup_jax.evaluation.baselines import interpolate_rows
+from lidarup_jax.evaluation.metrics import image_errors
+from lidarup_jax.geometry.projection import normalize, row_is_kept
+from lidarup_jax.geometry.sensors import get_sensor as _lookup_sensor
+from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params
 
 PROG = "lidarup"
 EXIT_OK, EXIT_FILES_FAILED, EXIT_ERROR = 0, 1, 2
@@ -58,8 +68,6 @@ def quiet_absl():
 
 def load_model(checkpoint: Optional[str]):
     """(ModelParams, path) from --checkpoint or the default model; CLIError on any problem."""
-    from lidarup_jax.checkpoint import restore_params
-
     if checkpoint is None:
         try:
             path = default_checkpoint_path()
@@ -81,11 +89,9 @@ def load_model(checkpoint: Optional[str]):
 
 
 def get_sensor(name):
-    """`lidarup_jax.sensors.get_sensor`, with CLIError for an unknown name."""
-    from lidarup_jax.sensors import get_sensor as lookup
-
+    """`lidarup_jax.geometry.sensors.get_sensor`, with CLIError for an unknown name."""
     try:
-        return lookup(name)
+        return _lookup_sensor(name)
     except ValueError as exc:
         raise CLIError(str(exc)) from None
 
@@ -99,9 +105,26 @@ def show_sensor(sensor, width: Optional[int]):
 
 
 def positive(name, value, minimum=1):
-    """CLIError when the option ``name`` was given a ``value`` below ``minimum`` (None passes)."""
-    if value is not None and value < minimum:
-        raise CLIError(f"{name} must be >= {minimum}, got {value}")
+    """`lidarup_jax.checks.positive_int` for the option ``name`` as a CLIError (None passes)."""
+    if value is None:
+        return None
+    try:
+        return positive_int(value, name, where=PROG, minimum=minimum)
+    except ValueError as exc:
+        raise CLIError(str(exc).removeprefix(f"{PROG}: ")) from None
+
+
+def model_for(args, sensor, *, report_needs_thin: bool = False):
+    """(params prepared for the geometry, geometry) of --checkpoint / --sensor / --mode / --ratio,
+    with the notes printed and the compilation cache enabled."""
+    params, ckpt_path = load_model(args.checkpoint)
+    geom = plan_geometry(params.config, sensor, args.mode, args.ratio, checkpoint_name=f"checkpoint {ckpt_path}")
+    if report_needs_thin and args.report and geom.mode != "thin":
+        raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
+    params, replaced = prepare_model(params, geom)
+    notes(params.config, geom, replaced, args)
+    enable_compile_cache(args.compile_cache)
+    return params, geom
 
 
 # --------------------------------------------------------------------------------------------
@@ -122,8 +145,6 @@ def compile_cache_dir(arg: Optional[str], env=None) -> Optional[Path]:
 
 def enable_compile_cache(arg: Optional[str]) -> None:
     """Point JAX's persistent compilation cache at `compile_cache_dir` (unless off or already set)."""
-    import jax
-
     path = compile_cache_dir(arg)
     if path is None or jax.config.jax_compilation_cache_dir:
         return
@@ -149,8 +170,6 @@ def strip_ext(name: str) -> str:
 
 
 def _supported(path: Path) -> bool:
-    from lidarup_jax.data.formats import SUPPORTED_EXTENSIONS
-
     low = path.name.lower()
     return not path.name.startswith(".") and any(low.endswith(e) for e in SUPPORTED_EXTENSIONS)
 
@@ -192,8 +211,6 @@ def collect_inputs(paths: Sequence[str], exclude: Optional[Path] = None):
 
 def problem_text(path, exc) -> str:
     """One line naming ``path`` and the problem ``exc`` (format errors already name the file)."""
-    from lidarup_jax.data.formats import PointCloudFormatError
-
     if isinstance(exc, PointCloudFormatError):
         return one_line(exc)
     return one_line(f"{path}: {exc}")
@@ -201,8 +218,6 @@ def problem_text(path, exc) -> str:
 
 def skip(path, exc) -> None:
     """Report a skipped file on stderr without breaking a progress bar."""
-    from tqdm import tqdm
-
     tqdm.write(f"{PROG}: skipped {problem_text(path, exc)}", file=sys.stderr)  # keeps a progress bar intact
 
 
@@ -210,15 +225,11 @@ def say(text: str, quiet: bool) -> None:
     """A per-file line on stdout that does not break the progress bar (on stderr)."""
     if quiet:
         return
-    from tqdm import tqdm
-
     tqdm.write(text, file=sys.stdout)
 
 
 def progress(total: Optional[int], quiet: bool, unit: str = "scan"):
     """A tqdm bar on stderr ("upsampling"), off with ``quiet``."""
-    from tqdm import tqdm
-
     return tqdm(total=total, unit=unit, desc="upsampling", file=sys.stderr, disable=True if quiet else None,
                 dynamic_ncols=True)
 
@@ -226,13 +237,11 @@ def progress(total: Optional[int], quiet: bool, unit: str = "scan"):
 def notes(config, geom: Geometry, replaced: bool, args) -> None:
     """The notes printed before upsampling: the chosen mode/ratio when picked automatically, a
     replaced ray-angle table, an unconditional model, a ratio the model was not trained for."""
-    from lidarup_jax.masks import upsample_factors_drawn
-
     if args.quiet:
         return
     masks = config.masks
     if args.mode == "auto" or args.ratio is None:
-        src = geom.input.image_spec.height if geom.mode == "sparse" else geom.height // geom.ratio + (geom.height % geom.ratio > 0)
+        src = geom.input.image_spec.height if geom.mode == "sparse" else int(row_is_kept(geom.height, geom.ratio).sum())
         print(f"{PROG}: {geom.mode} mode, ratio {geom.ratio}: {src} -> {geom.height} rows "
               f"({geom.dense.image_spec.width} columns)", file=sys.stderr)
     if replaced:
@@ -247,6 +256,23 @@ def notes(config, geom: Geometry, replaced: bool, args) -> None:
     elif "upsample" in masks.families and geom.ratio not in upsample_factors_drawn(masks):
         print(f"{PROG}: note: the model was trained for ratio(s) {list(upsample_factors_drawn(masks))}, running at {geom.ratio}",
               file=sys.stderr)
+
+
+def _masked_depth_mae(pred_img, truth_img, geom: Geometry):
+    """(depth MAE [m], pixels) under the evaluation protocol 'masked' (`lidarup_jax.evaluation.metrics`):
+    generated rows whose ground truth is valid; an empty prediction there counts as 0 m."""
+    spec = geom.dense.image_spec
+    mask = np.broadcast_to(~row_is_kept(spec.height, geom.ratio)[:, None], truth_img.shape[:2])
+    m = image_errors(np.asarray(pred_img)[None], np.asarray(truth_img)[None], mask[None], spec, protocol="masked")
+    return float(m["masked/depth_mae_m"]), int(m["masked/num_pixels"])
+
+
+def report_maes(depth, refl, valid, sparse, truth_img, geom: Geometry):
+    """(ours, bilinear) masked depth MAE, the same numbers `experiments.evaluate` reports."""
+    spec = geom.dense.image_spec
+    ours = normalize(np.where(valid, depth, 0.0), np.where(valid, refl, 0.0), spec)
+    bilinear = np.asarray(interpolate_rows(np.asarray(sparse)[None], geom.ratio, "bilinear"))[0, : spec.height]
+    return _masked_depth_mae(ours, truth_img, geom), _masked_depth_mae(bilinear, truth_img, geom)[0]
 
 
 def print_mae_summary(maes, base_maes) -> None:
@@ -268,8 +294,6 @@ def write_cloud(path, out: Path, fmt: str, cloud, geom: Geometry, *, samples: Op
     Returns (the per-file line naming ``path``, points written, (ours, bilinear) depth MAE of the
     generated rows [m] with ``report``, else None).
     """
-    from lidarup_jax.data.formats import write_points
-
     prep = cloud.prepared
     extras = None
     if fmt in HOLDS_FIELDS:
@@ -278,8 +302,6 @@ def write_cloud(path, out: Path, fmt: str, cloud, geom: Geometry, *, samples: Op
             extras["uncertainty"] = cloud.uncertainty
     out.parent.mkdir(parents=True, exist_ok=True)
     if fmt in ("las", "laz"):  # LAS 1.4 via laspy (lidarup_jax.data.las); generated/uncertainty as extra dims
-        from lidarup_jax.data.las import write_las
-
         write_las(out, cloud.points, extra_fields=extras)
     else:
         write_points(out, cloud.points, fmt=WRITE_FMT[fmt], extra_fields=extras)

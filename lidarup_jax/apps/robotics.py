@@ -1,7 +1,7 @@
 """``lidarup upsample`` for robotics inputs: a ROS bag / MCAP recording (a recording out) or a
 Velodyne / Ouster ``.pcap`` capture (one file per revolution, or one bag / MCAP).
 
-The command side of `lidarup_jax.recordings` and `lidarup_jax.captures`: argparse values in,
+The command side of `lidarup_jax.io.recordings` and `lidarup_jax.io.captures`: argparse values in,
 one-line `CLIError`s (exit 2) and exit statuses out; the library modules know nothing of it.
 """
 
@@ -11,6 +11,9 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+from tqdm import tqdm
+
 from lidarup_jax.apps.common import (
     EXIT_ERROR,
     EXIT_FILES_FAILED,
@@ -19,32 +22,21 @@ from lidarup_jax.apps.common import (
     HOLDS_FIELDS,
     PROG,
     CLIError,
-    enable_compile_cache,
     get_sensor,
-    load_model,
-    notes,
+    model_for,
     positive,
     print_mae_summary,
     progress,
     say,
     write_cloud,
 )
-from lidarup_jax.cloud import plan_geometry, prepare_model, scan_keys, upsample_clouds
+from lidarup_jax.cloud import scan_keys, upsample_clouds
+from lidarup_jax.io import recordings
+from lidarup_jax.io.captures import CaptureError, TruncatedCaptureError, capture_sensor, is_capture, read_capture
+from lidarup_jax.io.recordings import RecordingError, detect_kind, need_extra, upsample_recording
+from lidarup_jax.io.recordings.kinds import output_kind
 
 __all__ = ["upsample_recording_command", "upsample_capture_command"]
-
-
-def _model_for(args, sensor, *, report_needs_thin: bool = False):
-    """(params prepared for the geometry, geometry) of --checkpoint / --sensor / --mode / --ratio,
-    with the notes printed and the compilation cache enabled."""
-    params, ckpt_path = load_model(args.checkpoint)
-    geom = plan_geometry(params.config, sensor, args.mode, args.ratio, checkpoint_name=f"checkpoint {ckpt_path}")
-    if report_needs_thin and args.report and geom.mode != "thin":
-        raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
-    params, replaced = prepare_model(params, geom)
-    notes(params.config, geom, replaced, args)
-    enable_compile_cache(args.compile_cache)
-    return params, geom
 
 
 # --------------------------------------------------------------------------------------------
@@ -55,10 +47,6 @@ def _model_for(args, sensor, *, report_needs_thin: bool = False):
 def upsample_recording_command(args) -> int:
     """The recording branch of ``lidarup upsample``: exit 0, 1 (bad messages / truncated input:
     reported, the output holds every whole message) or raises CLIError (exit 2, nothing written)."""
-    from tqdm import tqdm
-
-    from lidarup_jax.recordings import RecordingError, detect_kind, need_extra, upsample_recording
-    from lidarup_jax.recordings.kinds import output_kind
 
     if len(args.inputs) != 1:
         raise CLIError("a recording is upsampled on its own: pass one recording and -o OUTPUT (a recording of its kind)")
@@ -71,7 +59,7 @@ def upsample_recording_command(args) -> int:
         output_kind(detect_kind(src), dst)
     except RecordingError as exc:
         raise CLIError(str(exc)) from None
-    params, geom = _model_for(args, get_sensor(args.sensor))
+    params, geom = model_for(args, get_sensor(args.sensor))
     bar = progress(None, args.quiet, unit="msg")
 
     def start(total):
@@ -106,8 +94,6 @@ def upsample_recording_command(args) -> int:
 
 def _batches(iterator, size: int):
     """Lists of ``size`` items; a truncated capture first yields the revolutions read so far."""
-    from lidarup_jax.captures import TruncatedCaptureError
-
     batch = []
     try:
         for item in iterator:
@@ -125,8 +111,6 @@ def _batches(iterator, size: int):
 
 def _capture_target(args, path: Path):
     """(sensor, the preset asked for or None, output path, format, recording writer factory or None)."""
-    from lidarup_jax.captures import CaptureError, capture_sensor
-
     meta = getattr(args, "meta", None)
     wanted = None if args.sensor in (None, "hdl64e") else args.sensor  # hdl64e: the CLI default
     try:
@@ -141,8 +125,6 @@ def _capture_target(args, path: Path):
                        "add --format ply, pcd, npz or las")
     writer = None
     if to_recording:  # a ROS 1 bag (.bag) or plain MCAP (.mcap) of PointCloud2 messages
-        from lidarup_jax import recordings
-
         try:
             recordings.need_extra("writing ROS bags and MCAP files")
         except recordings.RecordingError as exc:
@@ -189,9 +171,6 @@ class _CaptureRun:
 
 def _upsample_revolutions(run: _CaptureRun, params, geom, meta, wanted) -> int:
     """Upsample and write every revolution; the exit status (0, 1 truncated, 2 bad capture)."""
-    import jax
-
-    from lidarup_jax.captures import CaptureError, TruncatedCaptureError, read_capture
 
     args = run.args
     base_key = jax.random.key(args.seed)
@@ -224,10 +203,8 @@ def upsample_capture_command(args) -> int:
     """``lidarup upsample CAPTURE.pcap -o OUTDIR [--meta OS.json] ...``: every revolution is
     upsampled and written as ``OUTDIR/<capture>_<index:06d>.<ext>`` (default ply, which holds
     the ``generated`` flag), or into one bag/MCAP when ``-o`` ends with .mcap/.bag (needs
-    `lidarup_jax.recordings`). Exit status 0, 1 when the capture was truncated (the whole
+    `lidarup_jax.io.recordings`). Exit status 0, 1 when the capture was truncated (the whole
     revolutions are written), 2 for a bad capture or usage (nothing written)."""
-    from lidarup_jax.captures import is_capture
-
     captures = [p for p in args.inputs if is_capture(p)]
     if len(captures) != len(args.inputs):
         raise CLIError("give either one capture (.pcap) or point-cloud files/folders, not both")
@@ -238,7 +215,7 @@ def upsample_capture_command(args) -> int:
     positive("--steps", args.steps)
     positive("--batch-size", args.batch_size)
     positive("--samples", args.samples, 2)
-    params, geom = _model_for(args, sensor, report_needs_thin=True)
+    params, geom = model_for(args, sensor, report_needs_thin=True)
     if not args.quiet:
         print(f"{PROG}: {path}: {sensor.description}", file=sys.stderr)
     run = _CaptureRun(args, path, sensor, out, fmt, writer)

@@ -1,5 +1,5 @@
 """``lidarup show``: PNG pictures of scans (`lidarup_jax.viz`) or, with ``--rerun``, an
-interactive Rerun view (`lidarup_jax.rerun_view`)."""
+interactive Rerun view (`lidarup_jax.io.rerun_view`)."""
 
 from __future__ import annotations
 
@@ -21,15 +21,16 @@ from lidarup_jax.apps.common import (
     strip_ext,
 )
 from lidarup_jax.cloud import dense_sensor
+from lidarup_jax.data.formats import read_fields, read_points
+from lidarup_jax.evaluation import viz
+from lidarup_jax.geometry.projection import scan_to_image
+from lidarup_jax.io.rerun_view import RerunError, ViewFrame, record
 
 __all__ = ["show_pngs", "show_rerun"]
 
 
 def _draw_file(path, rel, outdir: Path, base, grid, ratio: int, extent: float):
     """Write FILE_range.png, FILE_bev.png and FILE_view.png; returns (points, paths written)."""
-    from lidarup_jax import viz
-    from lidarup_jax.data.formats import read_fields, read_points
-
     pts = read_points(path)
     img = viz.compose_dense_image(pts, read_fields(path).get("generated"), base, ratio)
     stem = outdir / rel.parent / strip_ext(rel.name)
@@ -46,10 +47,6 @@ def _draw_file(path, rel, outdir: Path, base, grid, ratio: int, extent: float):
 
 def _draw_compare(src: Path, dst: Path, outdir: Path, base, grid, ratio: int, extent: float):
     """Write OUT_compare.png (input vs output); returns (input points, output points, path)."""
-    from lidarup_jax import viz
-    from lidarup_jax.data.formats import read_fields, read_points
-    from lidarup_jax.projection import scan_to_image
-
     a, b = read_points(src), read_points(dst)
     names = (f"input ({base.name})", f"output ({grid.name})")
     images = {names[0]: scan_to_image(a, base),
@@ -103,8 +100,6 @@ def show_pngs(args) -> int:
 
 def _read_views(items):
     """(inputs [(path, points)], outputs [(path, points, generated, uncertainty)], files skipped)."""
-    from lidarup_jax.data.formats import read_fields, read_points
-
     inputs, outputs, failed = [], [], 0
     for path, _ in items:
         try:
@@ -123,8 +118,6 @@ def _read_views(items):
 
 def _frames(inputs, outputs) -> list:
     """The i-th input and the i-th output as step i of the view."""
-    from lidarup_jax.rerun_view import ViewFrame
-
     frames = []
     for i in range(max(len(inputs), len(outputs))):
         inp = inputs[i] if i < len(inputs) else None
@@ -148,8 +141,6 @@ def show_rerun(args) -> int:
     the i-th output are step i of the ``scan`` timeline. ``-o`` names the .rrd (a folder gets
     ``view.rrd``); without ``-o`` the Rerun viewer is spawned.
     """
-    from lidarup_jax.rerun_view import RerunError, record
-
     if not args.files and not args.compare:
         raise CLIError("nothing to show: give FILE(s) and/or --compare IN OUT")
     positive("--ratio", args.ratio)

@@ -11,35 +11,17 @@ import sys
 import time
 from pathlib import Path
 
-from lidarup_jax.apps.common import (
-    DEFAULT_OUT,
-    EXIT_FILES_FAILED,
-    EXIT_OK,
-    EXT,
-    HOLDS_FIELDS,
-    PROG,
-    CLIError,
-    collect_inputs,
-    enable_compile_cache,
-    get_sensor,
-    load_model,
-    notes,
-    print_mae_summary,
-    progress,
-    say,
-    skip,
-    strip_ext,
-    write_cloud,
-)
-from lidarup_jax.cloud import Geometry, plan_geometry, prepare_model, prepare_scan, scan_keys, upsample_clouds
+import jax
+
+from lidarup_jax.apps import common
+from lidarup_jax.cloud import Geometry, prepare_scan, scan_keys, upsample_clouds
+from lidarup_jax.data.formats import PointCloudFormatError, detect_format, read_points
 
 __all__ = ["upsample_files", "plan_outputs"]
 
 
 def plan_outputs(items, outdir: Path, fmt, samples):
-    """[(input, output path, output format)] and problems (unknown extensions); CLIError for clashes."""
-    from lidarup_jax.data.formats import PointCloudFormatError, detect_format
-
+    """[(input, output path, output format)] and problems (unknown extensions); common.CLIError for clashes."""
     plans, problems, seen = [], [], {}
     inputs = {p.resolve() for p, _ in items}
     for path, rel in items:
@@ -48,18 +30,18 @@ def plan_outputs(items, outdir: Path, fmt, samples):
         except PointCloudFormatError as exc:
             problems.append(str(exc))
             continue
-        out_fmt = fmt or DEFAULT_OUT[in_fmt]
-        if samples and out_fmt not in HOLDS_FIELDS:
-            raise CLIError(
+        out_fmt = fmt or common.DEFAULT_OUT[in_fmt]
+        if samples and out_fmt not in common.HOLDS_FIELDS:
+            raise common.CLIError(
                 f"--samples adds a per-point 'uncertainty' field, which {out_fmt} files cannot hold "
                 f"(output of {path}); add --format ply, pcd or npz"
             )
-        out = outdir / rel.parent / (strip_ext(rel.name) + EXT[out_fmt])
+        out = outdir / rel.parent / (common.strip_ext(rel.name) + common.EXT[out_fmt])
         key = out.resolve()
         if key in inputs:
-            raise CLIError(f"output {out} would overwrite the input {path}; choose another -o OUTDIR")
+            raise common.CLIError(f"output {out} would overwrite the input {path}; choose another -o OUTDIR")
         if key in seen:
-            raise CLIError(f"inputs {seen[key]} and {path} would both be written to {out}; upsample them into different folders")
+            raise common.CLIError(f"inputs {seen[key]} and {path} would both be written to {out}; upsample them into different folders")
         seen[key] = path
         plans.append((path, out, out_fmt))
     return plans, problems
@@ -69,39 +51,31 @@ def upsample_files(args) -> int:
     """The file branch of ``lidarup upsample`` (args: its argparse namespace, numbers checked).
 
     Returns exit status 0 (every file written) or 1 (some skipped, each named on stderr);
-    raises CLIError (exit 2, nothing written) for usage, checkpoint and geometry problems.
+    raises common.CLIError (exit 2, nothing written) for usage, checkpoint and geometry problems.
     """
     if args.report and args.mode == "sparse":
-        raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
-    sensor = get_sensor(args.sensor)
+        raise common.CLIError("--report compares generated rows with the scan itself and needs --mode thin")
+    sensor = common.get_sensor(args.sensor)
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
-        raise CLIError(f"-o {outdir} exists and is not a directory")
-    items, problems = collect_inputs(args.inputs, exclude=outdir if outdir.exists() else None)
+        raise common.CLIError(f"-o {outdir} exists and is not a directory")
+    items, problems = common.collect_inputs(args.inputs, exclude=outdir if outdir.exists() else None)
     plans, more = plan_outputs(items, outdir, args.format, args.samples)
     problems += more
     for text in problems:
-        print(f"{PROG}: skipped {text}", file=sys.stderr)
+        print(f"{common.PROG}: skipped {text}", file=sys.stderr)
     if not plans:
-        print(f"{PROG}: nothing to upsample", file=sys.stderr)
-        return EXIT_FILES_FAILED
+        print(f"{common.PROG}: nothing to upsample", file=sys.stderr)
+        return common.EXIT_FILES_FAILED
 
-    params, ckpt_path = load_model(args.checkpoint)
-    geom = plan_geometry(params.config, sensor, args.mode, args.ratio, checkpoint_name=f"checkpoint {ckpt_path}")
-    if args.report and geom.mode != "thin":
-        raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")
-    params, replaced = prepare_model(params, geom)
-    notes(params.config, geom, replaced, args)
-    enable_compile_cache(args.compile_cache)
+    params, geom = common.model_for(args, sensor, report_needs_thin=True)
     outdir.mkdir(parents=True, exist_ok=True)
     failed = _run_batches(plans, params, geom, args, failed=len(problems))
-    return EXIT_FILES_FAILED if failed else EXIT_OK
+    return common.EXIT_FILES_FAILED if failed else common.EXIT_OK
 
 
 def _load_chunk(chunk, b0: int, geom: Geometry):
     """[(file index, path, out, fmt, points, read seconds)] of the readable files; the number skipped."""
-    from lidarup_jax.data.formats import read_points
-
     loaded, failed = [], 0
     for i, (path, out, fmt) in enumerate(chunk):
         t0 = time.perf_counter()
@@ -109,7 +83,7 @@ def _load_chunk(chunk, b0: int, geom: Geometry):
             pts = read_points(path)
             prepare_scan(pts, geom)  # validates the points before they join a batch
         except (ValueError, OSError) as exc:
-            skip(path, exc)
+            common.skip(path, exc)
             failed += 1
             continue
         loaded.append((b0 + i, path, out, fmt, pts, time.perf_counter() - t0))
@@ -131,9 +105,9 @@ def _write_chunk(loaded, clouds, dt: float, geom: Geometry, args, tally: _Tally)
     for (_, path, out, fmt, _, t_io), cloud in zip(loaded, clouds):
         t0 = time.perf_counter()
         try:
-            line, n_out, mae = write_cloud(path, out, fmt, cloud, geom, samples=args.samples, report=args.report)
+            line, n_out, mae = common.write_cloud(path, out, fmt, cloud, geom, samples=args.samples, report=args.report)
         except (ValueError, OSError) as exc:
-            skip(path, exc)
+            common.skip(path, exc)
             failed += 1
             continue
         tally.written += 1
@@ -142,20 +116,18 @@ def _write_chunk(loaded, clouds, dt: float, geom: Geometry, args, tally: _Tally)
             tally.maes.append(mae[0])
             tally.base_maes.append(mae[1])
         secs = t_io + dt / len(loaded) + time.perf_counter() - t0
-        say(f"{line}, {secs:.2f} s", args.quiet)
+        common.say(f"{line}, {secs:.2f} s", args.quiet)
     return failed
 
 
 def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
     """Upsample and write every planned file; returns the number of failed files (incl. ``failed``)."""
-    import jax
-
     batch = min(args.batch_size, len(plans))
     k = args.samples or 1
     base_key = jax.random.key(args.seed)
     tally = _Tally()
     t_start = time.perf_counter()
-    bar = progress(len(plans), args.quiet)
+    bar = common.progress(len(plans), args.quiet)
     try:
         for b0 in range(0, len(plans), batch):
             chunk = plans[b0 : b0 + batch]
@@ -169,7 +141,7 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
                                              keys=keys, pad_to=batch)  # constant batch shape: one compilation
                 except (ValueError, OSError) as exc:
                     for item in loaded:
-                        skip(item[1], exc)
+                        common.skip(item[1], exc)
                     failed += len(loaded)
                     bar.update(len(chunk))
                     continue
@@ -181,9 +153,9 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
         bar.close()
     total = time.perf_counter() - t_start
     if not args.quiet:
-        print(f"{PROG}: {tally.written} of {tally.written + failed} file(s) written to {args.output} "
+        print(f"{common.PROG}: {tally.written} of {tally.written + failed} file(s) written to {args.output} "
               f"({tally.points_out:,} points), {total:.1f} s; sampling {tally.t_sampling:.1f} s ({args.steps} steps, "
               f"batch {batch} x {k} sample(s), the first batch includes compilation)")
-        print_mae_summary(tally.maes, tally.base_maes)
+        common.print_mae_summary(tally.maes, tally.base_maes)
     return failed
 

@@ -30,33 +30,38 @@ so the projection runs once at preparation instead of on every read; and it is s
 tied to one projection (the builder config); another geometry means preparing another
 config, from the same manual directory.
 
-Reading: ``tfds.data_source("kitti360", split="train", data_dir=...)`` or
-`lidarup_jax.data.sources.TfdsSource`. The file format is array_record, so neither
-preparation nor reading needs TensorFlow (``tfds.load`` / ``as_dataset`` would).
+Reading: `TfdsSource` (below), or ``tfds.data_source("kitti360", split="train", data_dir=...)``
+once this module is imported (importing it registers the builders). The file format is
+array_record, so neither preparation nor reading needs TensorFlow (``tfds.load`` /
+``as_dataset`` would).
+
+The machinery the builders share is `lidarup_jax.data.builder`, the label files
+`lidarup_jax.data.labels`; both keep their names importable from here.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import dataclasses
-import functools
 import logging
-import multiprocessing
 import os
 import re
 from pathlib import Path
-from typing import Any, Iterator, Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import tensorflow_datasets as tfds
-from etils import epath
 
-from lidarup_jax.data.sources import (
-    BadScanError,
-    check_bin_file_size,
-    read_scan,
-    validate_image,
+from lidarup_jax.data.builder import (
+    LidarBuilder,
+    ManualDownloadError,
+    RangeImageConfig,
+    Scan,
+    first_existing,
+    frame_number,
+    list_bins,
 )
+from lidarup_jax.data.labels import label_image, read_label_file
+from lidarup_jax.data.scan_source import ScanSource
+from lidarup_jax.data.scans import validate_image
 
 __all__ = [
     "ManualDownloadError",
@@ -71,288 +76,18 @@ __all__ = [
     "tfds_name",
     "get_builder",
     "prepare_dataset",
+    "TfdsSource",
     "label_image",
     "read_label_file",
 ]
 
 log = logging.getLogger("lidarup_jax.data")
 
-_LABEL_BYTES = 4  # uint32 per point
-
-
-class ManualDownloadError(FileNotFoundError):
-    """The manual directory is missing or incomplete; the message says what to download where."""
-
-
-@dataclasses.dataclass(eq=False)
-class RangeImageConfig(tfds.core.BuilderConfig):
-    """Builder config: which projection the stored images use.
-
-    Attributes:
-      sensor: `lidarup_jax.sensors` name whose ``image_spec`` is used ("hdl64e": R2DM's
-        64x1024 linear table, +3 deg to -25 deg, 1.45-80 m).
-    """
-
-    sensor: str = "hdl64e"
-
-
-def _default_configs() -> list[RangeImageConfig]:
-    return [
-        RangeImageConfig(
-            name="spherical_1024",
-            description="R2DM 'spherical-1024': HDL-64E, 64x1024, linear elevation table +3..-25 deg, 1.45-80 m",
-            sensor="hdl64e",
-        )
-    ]
-
-
-def _sensor_for(config: RangeImageConfig):
-    from lidarup_jax.sensors import get_sensor
-
-    return get_sensor(config.sensor)
-
-
-# --------------------------------------------------------------------------- labels
-
-
-def read_label_file(path: os.PathLike | str, num_points: int) -> np.ndarray:
-    """Read a SemanticKITTI-style ``.label`` file: uint32 per point; returns (N,) raw semantic ids.
-
-    The semantic id is the lower 16 bits (``l & 0xFFFF``); the upper 16 bits (instance)
-    are dropped.
-
-    Raises:
-      BadScanError: the size is not 4 bytes per point of the matching scan.
-    """
-    size = os.path.getsize(path)
-    if size != _LABEL_BYTES * num_points:
-        raise BadScanError(
-            path,
-            "truncated" if size % _LABEL_BYTES else "columns",
-            f"label file has {size} bytes, expected {_LABEL_BYTES} x {num_points} points = "
-            f"{_LABEL_BYTES * num_points} (uint32 per point of the matching .bin)",
-        )
-    raw = np.fromfile(path, dtype="<u4")
-    return (raw & 0xFFFF).astype(np.int32)
-
-
-def label_image(points: np.ndarray, labels: np.ndarray, spec, image: Optional[np.ndarray] = None) -> np.ndarray:
-    """Per-pixel label of the nearest point: (N, >=3) points + (N,) labels -> (H, W) int32.
-
-    Uses the range image's own rule (`projection.point_index_image`: the nearest point in
-    a pixel wins); `spec` is an ImageSpec or a Sensor.
-    Pixels with no point are 0; if `image` (H, W, 2) is given, pixels that are invalid
-    there are also 0, so label and image always agree on which pixels are empty.
-    """
-    from lidarup_jax import projection
-
-    labels = np.asarray(labels)
-    if labels.shape != (points.shape[0],):
-        raise ValueError(f"labels have shape {labels.shape}, expected ({points.shape[0]},)")
-    idx = projection.point_index_image(points, spec)
-    out = np.where(idx >= 0, labels[np.maximum(idx, 0)], 0).astype(np.int32)
-    if image is not None:
-        out[np.asarray(image)[..., 0] <= -1.0] = 0
-    return out
-
-
-# --------------------------------------------------------------------------- scan listing
-
-
-@dataclasses.dataclass(frozen=True)
-class _Scan:
-    key: str
-    bin_path: Path
-    rel_path: str
-    sequence: str
-    frame: int
-    label_path: Optional[Path] = None
-
-
-def _frame_number(path: Path) -> int:
-    try:
-        return int(path.stem)
-    except ValueError as err:
-        raise BadScanError(path, "format", f"file name {path.name!r} is not a frame number") from err
-
-
-def _first_existing(root: Path, candidates: Sequence[str], marker: str) -> Optional[Path]:
-    for c in candidates:
-        base = root / c if c else root
-        if (base / marker).is_dir():
-            return base
-    return None
-
-
-def _list_bins(d: Path) -> list[Path]:
-    return sorted(p for p in d.glob("*.bin") if p.is_file()) if d.is_dir() else []
-
-
-class _LidarBuilder(tfds.core.GeneratorBasedBuilder):
-    """Shared machinery: array_record by default, manual-dir checks, bad-file policy."""
-
-    VERSION = tfds.core.Version("1.0.0")
-    # TFDS 4.9's default `code_path` touches the `importlib_resources` backport, which it
-    # declares only for Python < 3.9; the module file is what it would find anyway.
-    code_path = epath.Path(__file__)
-    RELEASE_NOTES = {"1.0.0": "Range images (R2DM spherical-1024 projection) with identifiers."}
-    BUILDER_CONFIGS = _default_configs()
-    HAS_LABELS = False
-    CLI_NAME = ""
-    # Splits in a fixed order (name -> sequences / drives).
-    SPLITS: dict[str, Sequence[Any]] = {}
-
-    def __init__(self, *, on_error: str = "raise", num_workers: int = 1, **kwargs):
-        if on_error not in ("raise", "skip"):
-            raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
-        if int(num_workers) < 1:
-            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
-        kwargs.setdefault("file_format", "array_record")
-        super().__init__(**kwargs)
-        self.on_error = on_error
-        self.num_workers = int(num_workers)
-        self.skipped: list[str] = []  # messages of scans skipped while preparing
-
-    # -- features
-    def _info(self) -> tfds.core.DatasetInfo:
-        spec = _sensor_for(self.builder_config).image_spec
-        feats = {
-            "image": tfds.features.Tensor(
-                shape=(spec.height, spec.width, 2), dtype=np.float32, encoding=tfds.features.Encoding.ZLIB
-            ),
-            "sequence": tfds.features.Text(),
-            "frame": tfds.features.Scalar(dtype=np.int32),
-            "path": tfds.features.Text(),
-        }
-        if self.HAS_LABELS:
-            feats["label"] = tfds.features.Tensor(
-                shape=(spec.height, spec.width), dtype=np.int32, encoding=tfds.features.Encoding.ZLIB
-            )
-            feats["has_label"] = tfds.features.Scalar(dtype=np.bool_)
-        return self.dataset_info_from_configs(
-            features=tfds.features.FeaturesDict(feats),
-            supervised_keys=None,
-            # Keep the scans in (sequence, frame) order: evaluation reads them in order and
-            # the training pipeline shuffles by itself.
-            disable_shuffling=True,
-            homepage=self.HOMEPAGE,
-            description=self.__doc__,
-        )
-
-    # -- manual dir
-    def _missing(self, root: Path, what: str) -> ManualDownloadError:
-        return ManualDownloadError(
-            f"{self.name}: {what} (manual directory: {root}).\n"
-            f"Download and place the data like this:\n{tfds.core.utils.dedent(self.MANUAL_DOWNLOAD_INSTRUCTIONS)}\n"
-            f"then run: python -m lidarup_jax.data.prepare {self.CLI_NAME} --manual-dir {root} --data-dir OUT"
-        )
-
-    def list_scans(self, root: Path) -> dict[str, list[_Scan]]:
-        """Scans per split found under the manual directory `root` (no file is read)."""
-        raise NotImplementedError
-
-    def _checked_split_lists(self, root: Path) -> dict[str, list[_Scan]]:
-        if not root.is_dir():
-            raise self._missing(root, "the manual directory does not exist")
-        splits = self.list_scans(root)
-        total = sum(len(v) for v in splits.values())
-        if total == 0:
-            raise self._missing(root, "no scans found in the expected layout")
-        empty = [name for name, scans in splits.items() if not scans]
-        if empty:
-            raise self._missing(root, f"split(s) {empty} would be empty: their sequences/drives are missing")
-        # Cheap up-front validation: file sizes of every scan.
-        bad = []
-        for name in splits:
-            kept = []
-            for s in splits[name]:
-                try:
-                    check_bin_file_size(s.bin_path)
-                except BadScanError as err:
-                    bad.append(err)
-                    continue
-                kept.append(s)
-            splits[name] = kept
-        if bad:
-            if self.on_error == "raise":
-                shown = "\n  ".join(map(str, bad[:20])) + (f"\n  ... and {len(bad) - 20} more" if len(bad) > 20 else "")
-                raise BadScanError(
-                    bad[0].name,
-                    bad[0].reason,
-                    f"{len(bad)} bad file(s) found before preparing (re-download them, or prepare with "
-                    f"--on-error skip to leave them out):\n  {shown}",
-                )
-            self.skipped.extend(map(str, bad))
-            for err in bad:
-                log.warning("skipping bad scan: %s", err)
-            empty = [name for name, scans in splits.items() if not scans]
-            if empty:
-                raise self._missing(root, f"every scan of split(s) {empty} is bad (first: {bad[0]})")
-        return splits
-
-    def _split_generators(self, dl_manager: tfds.download.DownloadManager):
-        root = Path(os.fspath(dl_manager.manual_dir))
-        splits = self._checked_split_lists(root)
-        for name, scans in splits.items():
-            log.info("%s: split %s has %d scans", self.name, name, len(scans))
-        return {name: self._generate_examples(scans) for name, scans in splits.items()}
-
-    # -- examples
-    def _generate_examples(self, scans: Sequence[_Scan]) -> Iterator[tuple[int, dict[str, Any]]]:
-        # Integer keys = position in the sorted listing: with disable_shuffling TFDS stores
-        # the examples in key order.
-        job = functools.partial(_scan_example, sensor_name=self.builder_config.sensor, has_labels=self.HAS_LABELS)
-        if self.num_workers > 1 and len(scans) > 1:
-            ctx = multiprocessing.get_context("spawn")  # no fork of a process that imported jax
-            pool = concurrent.futures.ProcessPoolExecutor(self.num_workers, mp_context=ctx)
-            results = pool.map(job, scans, chunksize=8)
-        else:
-            pool, results = None, map(job, scans)
-        try:
-            for position, (scan, (ex, err)) in enumerate(zip(scans, results)):
-                if err is not None:
-                    if self.on_error == "raise":
-                        raise err
-                    self.skipped.append(str(err))
-                    log.warning("skipping bad scan (%d so far): %s", len(self.skipped), err)
-                    continue
-                yield position, ex
-        finally:
-            if pool is not None:
-                pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _scan_example(scan: _Scan, *, sensor_name: str, has_labels: bool):
-    """(example, None) for a good scan, (None, error) for a bad one (runs in worker processes)."""
-    from lidarup_jax import projection
-    from lidarup_jax.sensors import get_sensor
-
-    sensor = get_sensor(sensor_name)
-    spec = sensor.image_spec
-    name = str(scan.bin_path)
-    try:
-        points = read_scan(scan.bin_path)
-        image = validate_image(np.asarray(projection.scan_to_image(points, sensor), np.float32), name, spec)
-        ex = {"image": image, "sequence": scan.sequence, "frame": np.int32(scan.frame), "path": scan.rel_path}
-        if has_labels:
-            if scan.label_path is not None:
-                labels = read_label_file(scan.label_path, len(points))
-                ex["label"] = label_image(points, labels, sensor, image)
-                ex["has_label"] = True
-            else:
-                ex["label"] = np.zeros((spec.height, spec.width), np.int32)
-                ex["has_label"] = False
-    except (ValueError, OSError) as err:
-        if not isinstance(err, BadScanError):
-            err = BadScanError(name, "format" if isinstance(err, ValueError) else "unreadable", str(err))
-        return None, err
-    return ex, None
-
 
 # --------------------------------------------------------------------------- KITTI-360
 
 
-class Kitti360(_LidarBuilder):
+class Kitti360(LidarBuilder):
     """KITTI-360 raw Velodyne HDL-64E scans as 64x1024 range images (R2DM / LiDARGen split)."""
 
     HOMEPAGE = "https://www.cvlibs.net/datasets/kitti-360/"
@@ -372,23 +107,23 @@ class Kitti360(_LidarBuilder):
     Only the velodyne .bin files are read (float32 x, y, z, reflectance).
     """
 
-    def list_scans(self, root: Path) -> dict[str, list[_Scan]]:
-        base = _first_existing(root, ("", "KITTI-360", "kitti360"), "data_3d_raw")
+    def list_scans(self, root: Path) -> dict[str, list[Scan]]:
+        base = first_existing(root, ("", "KITTI-360", "kitti360"), "data_3d_raw")
         if base is None:
             raise self._missing(root, "no data_3d_raw/ folder found")
-        out: dict[str, list[_Scan]] = {}
+        out: dict[str, list[Scan]] = {}
         for split, seqs in self.SPLITS.items():
             scans = []
             for seq in seqs:
                 seq_name = f"2013_05_28_drive_{seq:04d}_sync"
                 d = base / "data_3d_raw" / seq_name / "velodyne_points" / "data"
-                files = _list_bins(d)
+                files = list_bins(d)
                 if not files:
                     log.warning("kitti360: sequence %s missing or empty (%s)", seq_name, d)
                 for f in files:
-                    frame = _frame_number(f)
+                    frame = frame_number(f)
                     scans.append(
-                        _Scan(f"{seq_name}/{frame:010d}", f, f.relative_to(root).as_posix(), seq_name, frame)
+                        Scan(f"{seq_name}/{frame:010d}", f, f.relative_to(root).as_posix(), seq_name, frame)
                     )
             out[split] = scans
         return out
@@ -401,7 +136,7 @@ _DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_sync$")
 KITTI_RAW_TEST_DRIVES = ("2011_09_30_drive_0028_sync",)
 
 
-class KittiRaw(_LidarBuilder):
+class KittiRaw(LidarBuilder):
     """KITTI raw data Velodyne HDL-64E scans; test = drive 2011_09_30_0028 (odometry 08), train = the rest."""
 
     HOMEPAGE = "https://www.cvlibs.net/datasets/kitti/raw_data.php"
@@ -421,38 +156,38 @@ class KittiRaw(_LidarBuilder):
     drive found. The test drive must be present.
     """
 
-    def list_scans(self, root: Path) -> dict[str, list[_Scan]]:
+    def list_scans(self, root: Path) -> dict[str, list[Scan]]:
         base = root
         if not any(root.glob("20??_??_??")) and (root / "raw_data").is_dir():
             base = root / "raw_data"
         drives = sorted(d for d in base.glob("20??_??_??/20??_??_??_drive_????_sync") if d.is_dir())
         if not drives:
             raise self._missing(root, "no YYYY_MM_DD/YYYY_MM_DD_drive_XXXX_sync/ folders found")
-        out: dict[str, list[_Scan]] = {"train": [], "test": []}
+        out: dict[str, list[Scan]] = {"train": [], "test": []}
         for d in drives:
             if not _DRIVE_RE.match(d.name) or not d.name.startswith(d.parent.name):
                 continue
             split = "test" if d.name in KITTI_RAW_TEST_DRIVES else "train"
-            files = _list_bins(d / "velodyne_points" / "data")
+            files = list_bins(d / "velodyne_points" / "data")
             if not files:
                 log.warning("kitti_raw: drive %s has no velodyne_points/data/*.bin", d.name)
             for f in files:
-                frame = _frame_number(f)
-                out[split].append(_Scan(f"{d.name}/{frame:010d}", f, f.relative_to(root).as_posix(), d.name, frame))
+                frame = frame_number(f)
+                out[split].append(Scan(f"{d.name}/{frame:010d}", f, f.relative_to(root).as_posix(), d.name, frame))
         return out
 
 
 # --------------------------------------------------------------------------- SemanticKITTI / SynLiDAR
 
 
-def _sequence_scans(root: Path, base: Path, seqs: Sequence[int], width: int, with_labels: str) -> list[_Scan]:
+def _sequence_scans(root: Path, base: Path, seqs: Sequence[int], width: int, with_labels: str) -> list[Scan]:
     """Scans of `sequences/{seq}/velodyne/*.bin`; with_labels: "required", "optional", "none"."""
     scans = []
     for seq in seqs:
         seq_name = f"{seq:0{width}d}"
         vel = base / "sequences" / seq_name / "velodyne"
         lab = base / "sequences" / seq_name / "labels"
-        files = _list_bins(vel)
+        files = list_bins(vel)
         if not files:
             log.warning("sequence %s missing or empty (%s)", seq_name, vel)
             continue
@@ -460,13 +195,13 @@ def _sequence_scans(root: Path, base: Path, seqs: Sequence[int], width: int, wit
         if with_labels == "required" and not lab.is_dir():
             raise FileNotFoundError(str(lab))
         for f in files:
-            frame = _frame_number(f)
+            frame = frame_number(f)
             label = lab / f"{f.stem}.label" if use_labels else None
-            scans.append(_Scan(f"{seq_name}/{frame:06d}", f, f.relative_to(root).as_posix(), seq_name, frame, label))
+            scans.append(Scan(f"{seq_name}/{frame:06d}", f, f.relative_to(root).as_posix(), seq_name, frame, label))
     return scans
 
 
-class SemanticKitti(_LidarBuilder):
+class SemanticKitti(LidarBuilder):
     """SemanticKITTI scans (KITTI odometry, HDL-64E) with per-pixel raw semantic labels."""
 
     HOMEPAGE = "http://www.semantic-kitti.org/"
@@ -487,8 +222,8 @@ class SemanticKitti(_LidarBuilder):
     validation 08; test 11-21 (no labels: label is all 0 and has_label False).
     """
 
-    def list_scans(self, root: Path) -> dict[str, list[_Scan]]:
-        base = _first_existing(root, ("", "dataset", "SemanticKITTI/dataset", "semantic_kitti/dataset"), "sequences")
+    def list_scans(self, root: Path) -> dict[str, list[Scan]]:
+        base = first_existing(root, ("", "dataset", "SemanticKITTI/dataset", "semantic_kitti/dataset"), "sequences")
         if base is None:
             raise self._missing(root, "no dataset/sequences/ folder found")
         out = {}
@@ -500,7 +235,7 @@ class SemanticKitti(_LidarBuilder):
         return out
 
 
-class Synlidar(_LidarBuilder):
+class Synlidar(LidarBuilder):
     """SynLiDAR synthetic 64-beam scans with per-pixel semantic labels (where labels are present)."""
 
     HOMEPAGE = "https://github.com/xiaoaoran/SynLiDAR"
@@ -520,8 +255,8 @@ class Synlidar(_LidarBuilder):
     Sequences without a labels/ folder are stored with label all 0 and has_label False.
     """
 
-    def list_scans(self, root: Path) -> dict[str, list[_Scan]]:
-        base = _first_existing(root, ("SynLiDAR", "synlidar", ""), "sequences")
+    def list_scans(self, root: Path) -> dict[str, list[Scan]]:
+        base = first_existing(root, ("SynLiDAR", "synlidar", ""), "sequences")
         if base is None:
             raise self._missing(root, "no SynLiDAR/sequences/ folder found")
         return {split: _sequence_scans(root, base, seqs, 2, "optional") for split, seqs in self.SPLITS.items()}
@@ -530,7 +265,7 @@ class Synlidar(_LidarBuilder):
 # --------------------------------------------------------------------------- preparation
 
 
-BUILDERS: dict[str, type[_LidarBuilder]] = {
+BUILDERS: dict[str, type[LidarBuilder]] = {
     "kitti360": Kitti360,
     "kitti_raw": KittiRaw,
     "semantickitti": SemanticKitti,
@@ -556,6 +291,72 @@ def tfds_name(name: str) -> str:
     return (cls.name if cls is not None else base) + sep + rest
 
 
+def _as_str(value) -> str:
+    if isinstance(value, np.ndarray) and value.shape == ():
+        value = value.item()
+    if isinstance(value, bytes):
+        return value.decode("utf-8")
+    return str(value)
+
+
+class TfdsSource(ScanSource):
+    """A prepared TFDS dataset (array_record), read through ``tfds.data_source``; no TensorFlow.
+
+    Args:
+      name: builder name, e.g. "kitti360", "kitti_raw", "semantic_kitti" (or the prepare
+        command's "semantickitti"), "synlidar", optionally with a config
+        ("kitti360/spherical_1024"); any other registered TFDS dataset with an "image"
+        feature works too.
+      data_dir: the ``--data-dir`` the dataset was prepared into.
+      split: TFDS split string ("train", "test", "train[:10%]", "train+test", ...).
+      on_error: "raise" or "skip".
+
+    Elements: {"image": (H, W, 2) float32, "index": int64, "sequence": str, "frame": int64,
+    "path": str, and "label": (H, W) int32 + "has_label": bool where the dataset has labels}.
+    """
+
+    def __init__(self, name: str, data_dir: os.PathLike | str, split: str = "train", *, on_error: str = "raise"):
+        super().__init__(on_error=on_error)
+        name = tfds_name(name)
+        self.name, self.data_dir, self.split = name, str(data_dir), split
+        hint = (
+            f"run `python -m lidarup_jax.data.prepare {cli_name(name)} --manual-dir DIR "
+            f"--data-dir {self.data_dir}` first"
+        )
+        try:
+            builder = tfds.builder(name, data_dir=self.data_dir)
+            prepared = builder.is_prepared()
+        except (AssertionError, KeyError) as err:  # TFDS signals "not prepared" like this
+            raise FileNotFoundError(f"TfdsSource: dataset {name!r} is not prepared under {self.data_dir}: {hint} ({err})") from err
+        if not prepared:
+            raise FileNotFoundError(f"TfdsSource: dataset {name!r} is not prepared under {self.data_dir}: {hint}")
+        self._ds = builder.as_data_source(split=split)
+
+    def __len__(self) -> int:
+        return len(self._ds)
+
+    def describe(self, index: int) -> str:
+        return f"{self.name}[{self.split}][{index}] under {self.data_dir}"
+
+    def load(self, index: int) -> dict[str, Any]:
+        ex = self._ds[index]
+        name = _as_str(ex["path"]) if "path" in ex else self.describe(index)
+        out: dict[str, Any] = {"image": validate_image(ex["image"], name), "index": np.int64(index)}
+        for key in ("sequence", "path"):
+            if key in ex:
+                out[key] = _as_str(ex[key])
+        if "frame" in ex:
+            out["frame"] = np.int64(ex["frame"])
+        if "label" in ex:
+            out["label"] = np.asarray(ex["label"], dtype=np.int32)
+        if "has_label" in ex:
+            out["has_label"] = np.bool_(ex["has_label"])
+        return out
+
+    def __repr__(self) -> str:
+        return f"TfdsSource({self.name!r}, {self.data_dir!r}, split={self.split!r}, {len(self)} items)"
+
+
 def get_builder(
     dataset: str,
     data_dir: os.PathLike | str,
@@ -567,7 +368,7 @@ def get_builder(
     """A builder instance for a prepare-command name or TFDS name."""
     key = cli_name(dataset)
     if key not in BUILDERS:
-        raise ValueError(f"unknown dataset {dataset!r}; known: {', '.join(CLI_NAMES)}")
+        raise ValueError(f"get_builder: unknown dataset {dataset!r}; known: {', '.join(CLI_NAMES)}")
     return BUILDERS[key](data_dir=os.fspath(data_dir), config=config, on_error=on_error, num_workers=num_workers)
 
 

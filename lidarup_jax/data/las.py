@@ -24,6 +24,8 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
+from lidarup_jax.io.fileio import atomic_write
+
 __all__ = ["LasError", "PIP_HINT", "write_las", "read_las", "write_las_merged"]
 
 PIP_HINT = 'pip install "lidarup-jax[las]"'
@@ -111,8 +113,6 @@ def write_las(path, points, *, extra_fields: Optional[Mapping[str, np.ndarray]] 
     except Exception as exc:  # noqa: BLE001 - laspy raises its own error types (e.g. no LAZ backend)
         hint = f" ({PIP_HINT} installs the LAZ backend lazrs)" if _compressed(path) else ""
         raise LasError(f"{path}: {type(exc).__name__}: {' '.join(str(exc).split())}{hint}") from None
-    from lidarup_jax.fileio import atomic_write
-
     try:
         return atomic_write(path, lambda f: f.write(buf.getvalue()))
     except FileNotFoundError as exc:

@@ -28,9 +28,12 @@ from __future__ import annotations
 import logging
 from typing import Any, Mapping, Optional, Sequence, Union
 
+import grain
+import jax
 import numpy as np
 
-from lidarup_jax.config import AUGMENTATIONS, ImageSpec
+from lidarup_jax.checks import positive_int
+from lidarup_jax.model.config import AUGMENTATIONS, ImageSpec
 
 __all__ = [
     "AugmentConfig",
@@ -41,8 +44,6 @@ __all__ = [
     "crop_azimuth",
     "ScanBatchIterator",
     "make_train_iterator",
-    "make_eval_iterator",
-    "measure_throughput",
 ]
 
 log = logging.getLogger("lidarup_jax.data")
@@ -70,7 +71,7 @@ def crop_azimuth(x: np.ndarray, start: int, width: int) -> np.ndarray:
     """Columns [start, start+width) of (H, W, ...), wrapping around (azimuth is periodic)."""
     w = x.shape[1]
     if not 0 < width <= w:
-        raise ValueError(f"crop width {width} must be in [1, {w}]")
+        raise ValueError(f"crop_azimuth: crop width {width} must be in [1, {w}]")
     cols = (int(start) + np.arange(width)) % w
     return np.take(x, cols, axis=1)
 
@@ -108,7 +109,7 @@ def augment_names(augment: Union[bool, str, Sequence[str], None]) -> tuple[str, 
     names = tuple(augment)
     bad = [a for a in names if a not in AUGMENTATIONS]
     if bad:
-        raise ValueError(f"unknown augmentation(s) {bad}; known: {', '.join(AUGMENTATIONS)} (or none)")
+        raise ValueError(f"augment_names: unknown augmentation(s) {bad}; known: {', '.join(AUGMENTATIONS)} (or none)")
     return tuple(a for a in AUGMENTATIONS if a in names)
 
 
@@ -146,21 +147,7 @@ def augment_example(example: Mapping[str, Any], rng: np.random.Generator, cfg: A
     return out
 
 
-def _crop_only(example: Mapping[str, Any], crop_width: int) -> dict[str, Any]:
-    out = dict(example)
-    for key in _SPATIAL_KEYS:
-        if key in out:
-            out[key] = np.ascontiguousarray(crop_azimuth(out[key], 0, crop_width))
-    return out
-
-
 # --------------------------------------------------------------------------- iterators
-
-
-def _import_grain():
-    import grain
-
-    return grain
 
 
 def _keep(example: Mapping[str, Any], keys: Optional[Sequence[str]]) -> dict[str, Any]:
@@ -168,19 +155,17 @@ def _keep(example: Mapping[str, Any], keys: Optional[Sequence[str]]) -> dict[str
         return dict(example)
     missing = [k for k in keys if k not in example]
     if missing:
-        raise KeyError(f"element has no key(s) {missing}; it has {sorted(example)}")
+        raise KeyError(f"make_train_iterator: element has no key(s) {missing}; it has {sorted(example)}")
     return {k: example[k] for k in keys}
 
 
 def _check_shard(shard_index: Optional[int], shard_count: Optional[int]) -> tuple[int, int]:
     if shard_index is None or shard_count is None:
-        import jax
-
         shard_index = jax.process_index() if shard_index is None else shard_index
         shard_count = jax.process_count() if shard_count is None else shard_count
     shard_index, shard_count = int(shard_index), int(shard_count)
     if shard_count < 1 or not 0 <= shard_index < shard_count:
-        raise ValueError(f"need 0 <= shard_index < shard_count, got {shard_index} / {shard_count}")
+        raise ValueError(f"make_train_iterator: need 0 <= shard_index < shard_count, got {shard_index} / {shard_count}")
     return shard_index, shard_count
 
 
@@ -190,11 +175,11 @@ def _spec_crop(image_spec: Optional[ImageSpec], crop_width: Optional[int]) -> Op
     crop_width = int(crop_width)
     width = image_spec.width if image_spec is not None else None
     if crop_width < 1 or (width is not None and crop_width > width):
-        raise ValueError(f"crop_width must be in [1, {width or 'W'}], got {crop_width}")
+        raise ValueError(f"make_train_iterator: crop_width must be in [1, {width or 'W'}], got {crop_width}")
     return crop_width
 
 
-class _BlockShard(_import_grain().MapDataset):
+class _BlockShard(grain.MapDataset):
     """Process `shard_index`'s view of a stream cut into global batches of `block * shard_count`:
     local element k is global element (k // block) * block * shard_count + shard_index * block + k % block.
     Lazy: only this process's elements are ever read."""
@@ -217,7 +202,7 @@ class _BlockShard(_import_grain().MapDataset):
         return f"BlockShard(shard {self._index} of {self._count}, block {self._block})"
 
 
-class ScanBatchIterator(_import_grain().DatasetIterator):
+class ScanBatchIterator(grain.DatasetIterator):
     """A grain iterator of numpy batches that also reports and logs skipped bad scans.
 
     It is a ``grain.DatasetIterator``: ``get_state()`` / ``set_state()`` and
@@ -296,11 +281,9 @@ def make_train_iterator(
     Returns:
       `ScanBatchIterator`; batches are dicts of numpy arrays with a leading B axis.
     """
-    grain = _import_grain()
-    if int(batch_size) < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    batch_size = positive_int(batch_size, "batch_size", where="make_train_iterator")
     if not 0 <= int(seed) < 2**32:
-        raise ValueError(f"seed must be in [0, 2**32), got {seed}")
+        raise ValueError(f"make_train_iterator: seed must be in [0, 2**32), got {seed}")
     if len(source) < 1:
         raise ValueError("make_train_iterator: the source is empty")
     shard_index, shard_count = _check_shard(shard_index, shard_count)
@@ -316,84 +299,7 @@ def make_train_iterator(
     if cfg.roll or cfg.flip or cfg.crop_width is not None:
         ds = ds.random_map(lambda ex, rng: augment_example(ex, rng, cfg))
     if shard_count > 1:
-        ds = _BlockShard(ds, shard_index, shard_count, int(batch_size))
-    ds = ds.batch(int(batch_size), drop_remainder=True)
+        ds = _BlockShard(ds, shard_index, shard_count, batch_size)
+    ds = ds.batch(batch_size, drop_remainder=True)
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=int(num_threads), prefetch_buffer_size=int(prefetch)))
     return ScanBatchIterator(iter(it), source)
-
-
-def make_eval_iterator(
-    source,
-    *,
-    batch_size: int,
-    crop_width: Optional[int] = None,
-    shard_index: Optional[int] = None,
-    shard_count: Optional[int] = None,
-    num_threads: int = 2,
-    prefetch: int = 4,
-    keys: Optional[Sequence[str]] = None,
-    drop_remainder: bool = False,
-) -> ScanBatchIterator:
-    """One pass over the source in order: no shuffle, no augmentation, no repeat.
-
-    Bad items of a source in ``on_error="skip"`` mode are dropped (not substituted, so
-    no scan is counted twice) and counted in ``iterator.skip_stats()``.
-
-    Args:
-      source: random-access source.
-      batch_size: per-process batch size; the last batch may be smaller unless
-        `drop_remainder`.
-      crop_width: keep columns [0, crop_width) (None: full width).
-      shard_index, shard_count: this process's shard of the items (default from jax).
-      keys: element keys to keep (None: all, including identifiers such as "path").
-
-    Returns:
-      `ScanBatchIterator` over dicts of numpy arrays with a leading batch axis.
-    """
-    grain = _import_grain()
-    if int(batch_size) < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    shard_index, shard_count = _check_shard(shard_index, shard_count)
-    getter = getattr(source, "try_get", None)
-    ds = grain.MapDataset.range(len(source))
-    if shard_count > 1:
-        ds = ds[shard_index::shard_count]
-    if getter is not None:
-        ds = ds.map(lambda i: getter(int(i)))
-    else:
-        ds = ds.map(lambda i: source[int(i)])
-
-    def finish(ex):
-        if ex is None:
-            return None
-        ex = _keep(ex, keys)
-        return _crop_only(ex, crop_width) if crop_width is not None else ex
-
-    ds = ds.map(finish)
-    it = ds.to_iter_dataset(grain.ReadOptions(num_threads=int(num_threads), prefetch_buffer_size=int(prefetch)))
-    it = it.batch(int(batch_size), drop_remainder=drop_remainder)
-    return ScanBatchIterator(iter(it), source)
-
-
-def measure_throughput(iterator, num_batches: int = 20, warmup: int = 2) -> dict[str, float]:
-    """Time `num_batches` batches after `warmup`; returns batches/s and scans/s.
-
-    Returns:
-      {"batches_per_s", "scans_per_s", "seconds", "batch_size"}.
-    """
-    import time
-
-    for _ in range(warmup):
-        next(iterator)
-    t0 = time.perf_counter()
-    n = 0
-    for _ in range(num_batches):
-        batch = next(iterator)
-        n += int(np.shape(batch["image"])[0])
-    dt = time.perf_counter() - t0
-    return {
-        "batches_per_s": num_batches / dt,
-        "scans_per_s": n / dt,
-        "seconds": dt,
-        "batch_size": n / max(num_batches, 1),
-    }

@@ -6,7 +6,7 @@ Usage::
         --manual-dir DIR --data-dir OUT [--config spherical_1024] [--on-error raise|skip] [--workers N]
 
 Prints the number of scans in each split. Read the result with
-``lidarup_jax.data.sources.TfdsSource(name, OUT, split)`` or
+``lidarup_jax.data.datasets.TfdsSource(name, OUT, split)`` or
 ``tfds.data_source(name, split=..., data_dir=OUT)`` (after ``import lidarup_jax.data.datasets``).
 ``--show-instructions`` prints the download layout of a dataset and exits.
 """
@@ -18,10 +18,13 @@ import logging
 import sys
 from typing import Optional, Sequence
 
+from tensorflow_datasets.core.utils import dedent
+
+from lidarup_jax.data.datasets import BUILDERS, CLI_NAMES, ManualDownloadError, prepare_dataset
+from lidarup_jax.data.scans import BadScanError
+
 
 def build_parser() -> argparse.ArgumentParser:
-    from lidarup_jax.data.datasets import CLI_NAMES
-
     p = argparse.ArgumentParser(
         prog="python -m lidarup_jax.data.prepare",
         description="Project a manually downloaded LiDAR dataset to range images and store it as TFDS array_record.",
@@ -45,11 +48,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from tensorflow_datasets.core.utils import dedent
-
-    from lidarup_jax.data.datasets import BUILDERS, ManualDownloadError, prepare_dataset
-    from lidarup_jax.data.sources import BadScanError
-
     if args.show_instructions:
         print(dedent(BUILDERS[args.dataset].MANUAL_DOWNLOAD_INSTRUCTIONS))
         return 0

@@ -10,7 +10,7 @@ network keys start with ``denoiser.`` (Fourier buffers: ``denoiser.coords_embedd
 
     params = convert_r2dm_checkpoint("r2dm-h-kitti360-300k.pth")     # EMA weights, unconditional
     params = convert_r2dm_checkpoint("fastlidar.pth")                 # the fork: conditional
-    python -m lidarup_jax.r2dm_import CKPT.pth OUTDIR [--ema | --weights] [--conditional]
+    python -m lidarup_jax.r2dm CKPT.pth OUTDIR [--ema | --weights] [--conditional]
     grads = weights_from_torch({"denoiser.in_conv.weight": g, ...}, config)   # torch names -> ours
     write_r2dm_checkpoint("out.pth", params)                           # ours -> R2DM's format
 
@@ -31,6 +31,7 @@ One job per module, imported in this order (no module imports a later one):
     convert       theirs -> ours: `convert_r2dm_checkpoint`, `convert_to_directory`, `main`
 """
 
+from lidarup_jax.r2dm import archive, cfg, convert, export, keys, styles
 from lidarup_jax.r2dm.archive import LazyTensor, R2DMCheckpoint, read_r2dm_checkpoint
 from lidarup_jax.r2dm.cfg import config_from_r2dm, fastlidar_cfg, r2dm_cfg
 from lidarup_jax.r2dm.convert import convert_r2dm_checkpoint, convert_to_directory, main
@@ -45,26 +46,5 @@ from lidarup_jax.r2dm.keys import (
 )
 from lidarup_jax.r2dm.styles import FASTLIDAR_KEYS, R2DM_KEYS, KeyStyle, checkpoint_format, key_style
 
-__all__ = [
-    "R2DMCheckpoint",
-    "LazyTensor",
-    "read_r2dm_checkpoint",
-    "checkpoint_format",
-    "KeyStyle",
-    "R2DM_KEYS",
-    "FASTLIDAR_KEYS",
-    "key_style",
-    "config_from_r2dm",
-    "r2dm_key_map",
-    "r2dm_buffer_shapes",
-    "weights_from_torch",
-    "weights_to_torch",
-    "weights_from_state_dict",
-    "jax_flatten",
-    "convert_r2dm_checkpoint",
-    "convert_to_directory",
-    "r2dm_cfg",
-    "fastlidar_cfg",
-    "write_r2dm_checkpoint",
-    "main",
-]
+# every submodule's public names, in the docstring's order
+__all__ = [*styles.__all__, *archive.__all__, *keys.__all__, *cfg.__all__, *export.__all__, *convert.__all__]

@@ -18,6 +18,7 @@ import pickle
 import zipfile
 from typing import Any, Mapping, Optional
 
+import ml_dtypes
 import numpy as np
 
 from lidarup_jax.r2dm.styles import checkpoint_format
@@ -46,8 +47,6 @@ class _StorageType:
     def dtype(self):
         dt = _STORAGE_DTYPES[self.name]
         if dt == "bfloat16":
-            import ml_dtypes
-
             return np.dtype(ml_dtypes.bfloat16)
         return np.dtype(dt)
 

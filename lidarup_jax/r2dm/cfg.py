@@ -12,6 +12,7 @@ import dataclasses
 import functools
 from typing import Any, Callable, Mapping, Optional
 
+from lidarup_jax.model.config import ModelConfig, load_config
 from lidarup_jax.r2dm.keys import _num_coord_channels
 from lidarup_jax.r2dm.styles import _err, checkpoint_format, key_style
 
@@ -248,8 +249,6 @@ def _assemble(found: _Found, temb_found: int, coord_encoding: str, c: dict, fmt:
               label: Callable, path: str):
     """The base config (``load_config("c")`` if conditional, else ``"r2dm"``) with image, model,
     training hyper-parameters and (for a conditional fork checkpoint) its training masks replaced."""
-    from lidarup_jax.config import ModelConfig, load_config
-
     mcfg, dcfg, diff = c["model"], c["data"], c["diffusion"]
     base_cfg = load_config("c" if conditional else "r2dm")
     masks = base_cfg.masks

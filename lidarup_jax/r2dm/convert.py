@@ -1,5 +1,5 @@
 """Theirs -> ours: an R2DM / Fast-LiDAR ``.pth`` checkpoint as `ModelParams` or a lidarup-jax
-checkpoint directory, and the ``python -m lidarup_jax.r2dm_import`` command line."""
+checkpoint directory, and the ``python -m lidarup_jax.r2dm`` command line."""
 
 from __future__ import annotations
 
@@ -7,6 +7,11 @@ import argparse
 import sys
 from typing import Optional
 
+import jax
+import jax.numpy as jnp
+
+from lidarup_jax.model.checkpoint import save_checkpoint
+from lidarup_jax.model.params import ModelParams, count_parameters
 from lidarup_jax.r2dm.archive import R2DMCheckpoint, read_r2dm_checkpoint
 from lidarup_jax.r2dm.cfg import config_from_r2dm
 from lidarup_jax.r2dm.keys import weights_from_state_dict
@@ -40,10 +45,6 @@ def convert_r2dm_checkpoint(path: str, use_ema: bool = True, conditional: Option
 
 def _convert(ckpt: R2DMCheckpoint, use_ema: bool, conditional: Optional[bool] = None):
     """(`ModelParams` of jax arrays, the checkpoint's ``global_step`` or None) of an open checkpoint."""
-    import jax
-    import jax.numpy as jnp
-
-    from lidarup_jax.params import ModelParams
 
     sd = ckpt.state_dict(use_ema)
     config = config_from_r2dm(ckpt.cfg, sd, ckpt.path, conditional)
@@ -66,9 +67,6 @@ def _read_params(path: str, use_ema: bool, conditional: Optional[bool]):
 def _save(params, step: Optional[int], fmt: str, checkpoint: str, outdir: str, use_ema: bool) -> str:
     """Save ``params`` as a lidarup-jax checkpoint at ``outdir`` (at ``step``, 0 if unknown);
     returns the one-line summary."""
-    from lidarup_jax.checkpoint import save_checkpoint
-    from lidarup_jax.params import count_parameters
-
     save_checkpoint(outdir, params, step=0 if step is None else step)
     m = params.config.model
     blocks = m.num_res_blocks if isinstance(m.num_res_blocks, int) else list(m.num_res_blocks)
@@ -86,7 +84,7 @@ def convert_to_directory(checkpoint: str, outdir: str, use_ema: bool = True, con
 
     Args:
       checkpoint: an R2DM or Fast-LiDAR checkpoint file (the format is detected).
-      outdir: the checkpoint directory to write (`lidarup_jax.checkpoint.save_checkpoint`), at
+      outdir: the checkpoint directory to write (`lidarup_jax.model.checkpoint.save_checkpoint`), at
         the file's ``global_step`` (0 if it has none).
       use_ema, conditional: as for `convert_r2dm_checkpoint`.
     Returns:
@@ -100,9 +98,9 @@ def convert_to_directory(checkpoint: str, outdir: str, use_ema: bool = True, con
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    """``python -m lidarup_jax.r2dm_import CKPT.pth OUTDIR [--ema | --weights] [--conditional]``."""
+    """``python -m lidarup_jax.r2dm CKPT.pth OUTDIR [--ema | --weights] [--conditional]``."""
     parser = argparse.ArgumentParser(
-        prog="python -m lidarup_jax.r2dm_import",
+        prog="python -m lidarup_jax.r2dm",
         description="Convert an R2DM or Fast-LiDAR PyTorch checkpoint (.pth) to a lidarup-jax checkpoint "
         "(no PyTorch needed; the format is detected).",
     )

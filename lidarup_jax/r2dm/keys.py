@@ -13,6 +13,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from lidarup_jax.model.denoiser import weight_shapes
+from lidarup_jax.model.params import nest_flat_dict
+from lidarup_jax.model.unet import num_fourier_features
 from lidarup_jax.r2dm.archive import LazyTensor
 from lidarup_jax.r2dm.styles import R2DM_KEYS, KeyStyle, _err, key_style
 
@@ -33,8 +36,6 @@ _SCALE = np.float32(1 / np.sqrt(2))
 
 def _num_coord_channels(model, height: int, width: int) -> int:
     """Input channels the coordinate encoding adds (2 per Fourier feature; 0 for "none")."""
-    from lidarup_jax.unet import num_fourier_features
-
     return 0 if model.coord_encoding == "none" else 2 * sum(num_fourier_features(height, width))
 
 
@@ -74,29 +75,28 @@ def _to_torch_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(shape)
 
 
-def _from_torch(a: np.ndarray) -> np.ndarray:
-    """Torch layout -> ours: OIHW -> HWIO, (out, in) -> (in, out), vectors unchanged."""
+def _relayout(a: np.ndarray, conv_axes: tuple[int, int, int, int]) -> np.ndarray:
+    """A 4-D kernel transposed by ``conv_axes``, a matrix transposed, a vector unchanged."""
     if a.ndim == 4:
-        return np.ascontiguousarray(a.transpose(2, 3, 1, 0))
+        return np.ascontiguousarray(a.transpose(conv_axes))
     if a.ndim == 2:
         return np.ascontiguousarray(a.T)
     return a
+
+
+def _from_torch(a: np.ndarray) -> np.ndarray:
+    """Torch layout -> ours: OIHW -> HWIO, (out, in) -> (in, out), vectors unchanged."""
+    return _relayout(a, (2, 3, 1, 0))
 
 
 def _to_torch(a: np.ndarray) -> np.ndarray:
     """Our layout -> torch: HWIO -> OIHW, (in, out) -> (out, in), vectors unchanged."""
-    if a.ndim == 4:
-        return np.ascontiguousarray(a.transpose(3, 2, 0, 1))
-    if a.ndim == 2:
-        return np.ascontiguousarray(a.T)
-    return a
+    return _relayout(a, (3, 2, 0, 1))
 
 
 def r2dm_key_map(config, style: KeyStyle = R2DM_KEYS) -> dict[str, tuple[tuple[str, ...], tuple[int, ...]]]:
     """Torch state-dict key -> (our weight path, torch tensor shape), for every trainable tensor
     (names in ``style``: `R2DM_KEYS` by default, `FASTLIDAR_KEYS` for the fork)."""
-    from lidarup_jax.model import weight_shapes
-
     out = {}
     for path, sd in jax_flatten(weight_shapes(config)):
         key = _r2dm_module(path[:-1]) + "." + _r2dm_leaf(path[:-1], path[-1])
@@ -146,8 +146,6 @@ def jax_flatten(tree, prefix=()):
 
 def _fourier_tables(config) -> tuple[np.ndarray, np.ndarray]:
     """R2DM's FourierFeatures buffers: freqs (F, 2, 1, 1) = 2^k per angle, phase (F,) = 0."""
-    from lidarup_jax.unet import num_fourier_features
-
     lh, lw = num_fourier_features(config.image.height, config.image.width)
     freqs = np.zeros((lh + lw, 2), np.float32)
     freqs[:lh, 0] = 2.0 ** np.arange(lh)
@@ -194,8 +192,6 @@ def _check_keys(keys, required, allowed, path: str):
 
 
 def _map_trainable(arrays: Mapping[str, Any], kmap, path: str, check_finite: bool) -> dict:
-    from lidarup_jax.params import nest_flat_dict
-
     flat = {}
     for key, (ours, shape) in kmap.items():
         shp = tuple(arrays[key].shape)
@@ -218,7 +214,7 @@ def weights_from_torch(arrays: Mapping[str, Any], config, path: str = "arrays") 
         ``np.asarray`` takes. Buffers (``coords``, ``*.scale``, ``*.kernel``, Fourier tables,
         ``_dummy``) may be present and are ignored.
     Returns:
-      The weight pytree of `lidarup_jax.model.weight_shapes(config)` (Flax layout: conv HWIO,
+      The weight pytree of `lidarup_jax.model.denoiser.weight_shapes(config)` (Flax layout: conv HWIO,
       dense (in, out)) of float32 numpy arrays; the mapping is a pure transpose per tensor, so
       it maps gradients as it maps weights.
     Raises:

@@ -63,6 +63,13 @@ class _PickleWriter:
             n = (v.bit_length() + 8) // 8
             w(pickle.LONG1 + bytes([n]) + v.to_bytes(n, "little", signed=True))
 
+    def _marked(self, values, close: bytes):
+        """MARK, every value, then the opcode ``close`` that builds them into the container."""
+        self.out.write(pickle.MARK)
+        for x in values:
+            self._obj(x)
+        self.out.write(close)
+
     def _obj(self, v):
         w = self.out.write
         if v is None:
@@ -79,28 +86,18 @@ class _PickleWriter:
         elif isinstance(v, TorchTensor):
             self._tensor(v)
         elif isinstance(v, tuple):
-            if not v:
+            if v:
+                self._marked(v, pickle.TUPLE)
+            else:
                 w(pickle.EMPTY_TUPLE)
-                return
-            w(pickle.MARK)
-            for x in v:
-                self._obj(x)
-            w(pickle.TUPLE)
         elif isinstance(v, list):
             w(pickle.EMPTY_LIST)
             if v:
-                w(pickle.MARK)
-                for x in v:
-                    self._obj(x)
-                w(pickle.APPENDS)
+                self._marked(v, pickle.APPENDS)
         elif isinstance(v, Mapping):
             w(pickle.EMPTY_DICT)
             if v:
-                w(pickle.MARK)
-                for k, x in v.items():
-                    self._obj(k)
-                    self._obj(x)
-                w(pickle.SETITEMS)
+                self._marked([y for item in v.items() for y in item], pickle.SETITEMS)
         else:
             raise TypeError(f"write_r2dm_checkpoint: cannot store a {type(v).__name__} in the cfg")
 

@@ -10,9 +10,12 @@ import pytest
 
 tfds = pytest.importorskip("tensorflow_datasets")
 
-from lidarup_jax.data import datasets  # noqa: E402  (registers the builders)
-from lidarup_jax.data.datasets import ManualDownloadError, prepare_dataset  # noqa: E402
-from lidarup_jax.data.sources import BadScanError, TfdsSource  # noqa: E402
+from lidarup_jax.data import datasets, sources  # noqa: E402  (datasets registers the builders)
+from lidarup_jax.data.datasets import ManualDownloadError, TfdsSource, prepare_dataset  # noqa: E402
+from lidarup_jax.data.formats import read_kitti_bin  # noqa: E402
+from lidarup_jax.data.pipeline import make_train_iterator  # noqa: E402
+from lidarup_jax.data.scans import BadScanError  # noqa: E402
+from lidarup_jax.geometry.projection import pixel_indices, scan_to_image  # noqa: E402
 
 LIDAR = Path(__file__).resolve().parents[1] / "fixtures" / "lidar"
 
@@ -29,10 +32,19 @@ def semantic_pair() -> tuple[Path, Path]:
     return bins[0], bins[0].with_suffix(".label")
 
 
-def _expected_image(path: Path) -> np.ndarray:
-    from lidarup_jax.data.formats import read_kitti_bin
-    from lidarup_jax.projection import scan_to_image
+def make_semantickitti(root: Path, test_scan: Path) -> Path:
+    """SemanticKITTI layout under `root`: the labelled fixture scan as sequences 00 (train) and 08
+    (validation), `test_scan` as sequence 11 (test, no labels). Returns the sequences folder."""
+    scan, label = semantic_pair()
+    base = root / "dataset" / "sequences"
+    for seq in ("00", "08"):
+        _put(scan, base / seq / "velodyne" / "000720.bin")
+        _put(label, base / seq / "labels" / "000720.label")
+    _put(test_scan, base / "11" / "velodyne" / "000000.bin")
+    return base
 
+
+def _expected_image(path: Path) -> np.ndarray:
     return scan_to_image(read_kitti_bin(path))
 
 
@@ -77,8 +89,6 @@ def test_kitti360_prepare_counts_and_stored_images_equal_the_projection(kitti360
 
 
 def test_prepared_dataset_feeds_the_training_pipeline(kitti360_prepared):
-    from lidarup_jax.data.pipeline import make_train_iterator
-
     _, out, placed, _, _ = kitti360_prepared
     src = TfdsSource("kitti360", out, "train")
     assert len(src) == 2 and src[1]["frame"] == 7 and src[1]["sequence"] == "2013_05_28_drive_0003_sync"
@@ -133,14 +143,8 @@ def test_truncated_scan_stops_before_writing_or_is_skipped_and_reported(tmp_path
 
 
 def test_semantickitti_labels_follow_the_nearest_point_of_each_pixel(tmp_path):
-    from lidarup_jax.projection import pixel_indices
-
     scan, label = semantic_pair()
-    base = tmp_path / "m" / "dataset" / "sequences"
-    for seq in ("00", "08"):
-        _put(scan, base / seq / "velodyne" / "000720.bin")
-        _put(label, base / seq / "labels" / "000720.label")
-    _put(kitti_bins()[0], base / "11" / "velodyne" / "000000.bin")  # test: no labels
+    make_semantickitti(tmp_path / "m", kitti_bins()[0])  # test: a KITTI scan, no labels
     counts, _ = prepare_dataset("semantickitti", tmp_path / "m", tmp_path / "out")
     assert counts == {"train": 1, "validation": 1, "test": 1}
 
@@ -167,12 +171,7 @@ def test_semantickitti_labels_follow_the_nearest_point_of_each_pixel(tmp_path):
 
 
 def test_semantickitti_label_file_of_the_wrong_length_is_named(tmp_path):
-    scan, label = semantic_pair()
-    base = tmp_path / "m" / "dataset" / "sequences"
-    for seq in ("00", "08"):
-        _put(scan, base / seq / "velodyne" / "000720.bin")
-        _put(label, base / seq / "labels" / "000720.label")
-    _put(scan, base / "11" / "velodyne" / "000720.bin")
+    base = make_semantickitti(tmp_path / "m", semantic_pair()[0])
     short = base / "08" / "labels" / "000720.label"
     short.write_bytes(short.read_bytes()[:-8])
     with pytest.raises(BadScanError, match=r"08/labels/000720\.label: label file has"):
@@ -227,3 +226,9 @@ def test_builder_names_map_to_the_prepare_command_and_back():
     for cli, cls in datasets.BUILDERS.items():
         assert datasets.cli_name(cls.name) == cli and datasets.tfds_name(cli) == cls.name
     assert datasets.tfds_name("semantickitti/spherical_1024") == "semantic_kitti/spherical_1024"
+
+
+def test_tfds_source_lives_beside_the_builders_and_its_old_name_still_works():
+    with pytest.warns(DeprecationWarning, match="lidarup_jax.data.datasets.TfdsSource"):
+        assert sources.TfdsSource is TfdsSource
+    assert issubclass(TfdsSource, sources.ScanSource)

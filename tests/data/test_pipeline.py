@@ -1,20 +1,20 @@
-"""The grain input pipeline: batches, augmentation, sharding, resume, evaluation, bad items."""
+"""The grain input pipeline: batches, augmentation, sharding, resume, bad items (skip and try_get)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lidarup_jax.config import TrainConfig, load_config
+from lidarup_jax.model.config import TrainConfig, load_config
 from lidarup_jax.data.pipeline import (
     AugmentConfig,
     augment_example,
     augment_names,
     crop_azimuth,
-    make_eval_iterator,
     make_train_iterator,
 )
-from lidarup_jax.data.sources import BadScanError, ScanSource
+from lidarup_jax.data.scan_source import ScanSource
+from lidarup_jax.data.scans import BadScanError
 
 H, W = 4, 16
 
@@ -205,17 +205,6 @@ def test_orbax_checkpoint_manager_saves_and_restores_the_iterator(tmp_path):
         np.testing.assert_array_equal(e, g)
 
 
-def test_eval_iterator_is_one_ordered_unaugmented_pass_with_a_partial_last_batch():
-    src = CodedSource(10)
-    batches = list(make_eval_iterator(src, batch_size=4, shard_index=0, shard_count=1))
-    assert [len(b["index"]) for b in batches] == [4, 4, 2]
-    images = np.concatenate([b["image"] for b in batches])
-    np.testing.assert_array_equal(images, np.stack([_coded_image(i) for i in range(10)]))
-    assert set(batches[0]) == {"image", "label", "index"}
-    shard1 = list(make_eval_iterator(src, batch_size=4, shard_index=1, shard_count=2))
-    assert np.concatenate([b["index"] for b in shard1]).tolist() == [1, 3, 5, 7, 9]
-
-
 def test_raise_mode_stops_at_a_bad_item_naming_it():
     it = _train(CodedSource(6, bad={2}), augment=False, shuffle=False)
     with pytest.raises(BadScanError, match="scan_0002.bin"):
@@ -235,11 +224,13 @@ def test_skip_mode_substitutes_counts_and_never_serves_bad_items():
     assert src[5]["index"] == 7 and src[0]["index"] == 1 and src[11]["index"] == 11
 
 
-def test_skip_mode_eval_drops_bad_items_instead_of_duplicating():
+def test_skip_mode_try_get_drops_bad_items_instead_of_duplicating():
+    """What the evaluation reads through: a bad item is None (counted once), never a substitute."""
     src = CodedSource(10, bad={3, 9}, on_error="skip")
-    batches = list(make_eval_iterator(src, batch_size=4, shard_index=0, shard_count=1))
-    assert np.concatenate([b["index"] for b in batches]).tolist() == [0, 1, 2, 4, 5, 6, 7, 8]
-    assert src.skip_stats().bad_items == 2
+    got = [src.try_get(i) for i in range(10)] + [src.try_get(3)]
+    assert [i for i, el in enumerate(got[:10]) if el is not None] == [0, 1, 2, 4, 5, 6, 7, 8]
+    assert got[10] is None and all(int(el["index"]) == i for i, el in enumerate(got[:10]) if el is not None)
+    assert src.skip_stats().bad_items == 2 and src.skip_stats().substitutions == 0
 
 
 def test_skip_mode_gives_up_when_most_items_are_bad():

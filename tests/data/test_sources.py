@@ -8,8 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidarup_jax.config import ImageSpec
-from lidarup_jax.data.sources import BadScanError, BinDirectorySource, CachedSource, SyntheticSource, validate_points
+from lidarup_jax.data import scan_source, scans, sources
+from lidarup_jax.data.formats import read_kitti_bin, read_points
+from lidarup_jax.data.scans import BadScanError, validate_points
+from lidarup_jax.data.sources import BinDirectorySource, CachedSource, MixedSource, SyntheticSource
+from lidarup_jax.data.synthetic import synthetic_scan
+from lidarup_jax.geometry.projection import scan_to_image
+from lidarup_jax.geometry.sensors import get_sensor
+from lidarup_jax.model.config import ImageSpec
 
 LIDAR = Path(__file__).resolve().parents[1] / "fixtures" / "lidar"
 
@@ -25,9 +31,6 @@ def _points(path: Path) -> np.ndarray:
 
 
 def _expected_image(path: Path, spec=ImageSpec()) -> np.ndarray:
-    from lidarup_jax.data.formats import read_kitti_bin
-    from lidarup_jax.projection import scan_to_image
-
     return scan_to_image(read_kitti_bin(path), spec)
 
 
@@ -96,10 +99,6 @@ def test_wrong_column_count_is_detected_even_when_the_size_looks_right(tmp_path)
 
 
 def test_other_formats_are_read_by_pattern_with_their_sensor(tmp_path):
-    from lidarup_jax.data.formats import read_points
-    from lidarup_jax.projection import scan_to_image
-    from lidarup_jax.sensors import get_sensor
-
     sweep = next((LIDAR / "nuscenes_hdl32e").glob("*.pcd.bin"))
     shutil.copy(sweep, tmp_path / "a.pcd.bin")
     src = BinDirectorySource(tmp_path, get_sensor("hdl32e"), pattern="*.pcd.bin")
@@ -139,10 +138,6 @@ def test_missing_directory_is_a_clear_error(tmp_path):
 
 
 def test_synthetic_source_is_deterministic_per_seed_and_index():
-    from lidarup_jax.data.synthetic import synthetic_scan
-    from lidarup_jax.projection import scan_to_image
-    from lidarup_jax.sensors import get_sensor
-
     src = SyntheticSource(4, seed=2)
     item = src[3]
     assert len(src) == 4 and item["index"] == 3
@@ -155,8 +150,6 @@ def test_synthetic_source_is_deterministic_per_seed_and_index():
 
 
 def test_mixed_source_repeats_parts_in_order():
-    from lidarup_jax.data.sources import MixedSource
-
     class Const(SyntheticSource):
         def __init__(self, n, value):
             super().__init__(n, seed=0)
@@ -199,3 +192,10 @@ def test_source_from_explicit_files_keeps_their_order(tmp_path):
     with pytest.raises(BadScanError):
         BinDirectorySource.from_files([bad])
     assert len(BinDirectorySource.from_files([bad, files[0]], on_error="skip")) == 1
+
+
+def test_names_moved_out_of_sources_stay_importable_from_it():
+    for name in ("BadScanError", "read_scan", "validate_points", "validate_image", "check_bin_file_size",
+                 "list_scan_files"):
+        assert getattr(sources, name) is getattr(scans, name)
+    assert sources.ScanSource is scan_source.ScanSource and sources.SkipStats is scan_source.SkipStats

@@ -7,21 +7,46 @@ frame), projected with the default 64x1024 ImageSpec.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from lidarup_jax.config import ImageSpec
+from lidarup_jax.model.config import ImageSpec
+from lidarup_jax.data import synthetic
 from lidarup_jax.data.synthetic import synthetic_scan
-from lidarup_jax.projection import points_to_depth_reflectance
-from lidarup_jax.sensors import SENSOR_NAMES, get_sensor
+from lidarup_jax.data.synthetic.layout import build_scene
+from lidarup_jax.data.synthetic.lidar import sensor_model
+from lidarup_jax.geometry.projection import points_to_depth_reflectance
+from lidarup_jax.geometry.sensors import SENSOR_NAMES, get_sensor
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "lidar"
 REAL_FILES = sorted((FIXTURES / "kitti_hdl64e").glob("*.bin")) + sorted((FIXTURES / "semantickitti_hdl64e").glob("*.bin"))
 SEEDS = range(8)
 DEPTH_BINS = np.geomspace(1.45, 80.0, 21)  # log-spaced over the kept range
 REFL_BINS = np.linspace(0.0, 1.0, 21)
+
+# sha256 (first 16 hex digits) of the generator's output, recorded with the code as it was before
+# synthetic.py was split into the synthetic/ package (numpy 2.4, x86-64): the split, and any
+# later clean-up, must leave every scan bit for bit the same. A deliberate change of the
+# generator updates these digests (and says why in its commit).
+DIGEST_SCANS_0_7 = "8ce7788a343f1a94"          # hdl64e, seeds 0..7 (the `synthetic_scans` fixture)
+DIGEST_SCANS_NEG3_HUGE = "45b11348794ca911"    # hdl64e, seeds -3 and 2**70
+DIGEST_SCENES_8_39 = "60b7dd8fc236c8e8"        # the primitive tables of the hdl64e scenes 8..39
+DIGEST_OTHER_SENSORS = {                       # seed 1 on every other preset
+    "hdl32e": "f53a43398669c5de", "vlp16": "e69fa0e7925821ac", "vlp32c": "194c8cecf53dccff",
+    "os1-64": "e0b538745481d72d", "os1-128": "898a0cf287732076", "os0-32": "303a20fa5f2fa49c",
+    "os0-64": "1f40f52e4746591b", "os0-128": "81a11e438066b106", "os2-32": "b27f3b2dd23c7ff5",
+    "os2-64": "637f9c083685609b", "os2-128": "03e0e5eb54837aed",
+}
+
+
+def _digest(arrays) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
 
 
 def _image_stats(points: np.ndarray) -> dict:
@@ -76,6 +101,14 @@ def test_same_seed_same_scan_and_seeds_differ(synthetic_scans):
     for other in others:
         assert other.shape != a.shape or not np.array_equal(other, a)
     np.testing.assert_array_equal(synthetic_scan(2**70), huge)
+    assert _digest(others[1:]) == DIGEST_SCANS_NEG3_HUGE
+
+
+def test_scans_and_scenes_are_bit_identical_to_the_recorded_generator(synthetic_scans):
+    assert _digest(synthetic_scans) == DIGEST_SCANS_0_7
+    scenes = [build_scene(synthetic._rng(seed), sensor_model("hdl64e")) for seed in range(8, 40)]
+    assert {sc.style for sc in scenes} == {"urban", "residential", "suburban", "rural"}
+    assert _digest([table for sc in scenes for table in sc.arrays()]) == DIGEST_SCENES_8_39
 
 
 def test_bad_seed_or_sensor_raises_clear_error():
@@ -155,3 +188,4 @@ def test_other_sensors_use_their_preset_beams(name):
     assert clear.sum() >= sensor.beams // 2
     assert (depth[clear] > 0).mean(axis=1).min() > 0.05
     np.testing.assert_array_equal(synthetic_scan(1, sensor=sensor), pts)  # a Sensor works too
+    assert _digest([pts]) == DIGEST_OTHER_SENSORS[name]

@@ -9,8 +9,8 @@ import numpy as np
 
 from experiments import export
 from helpers import FIXTURES, micro_config
-from lidarup_jax.checkpoint import TrainCheckpointer, read_meta, restore_params
-from lidarup_jax.training import init_train_state
+from lidarup_jax.model.checkpoint import TrainCheckpointer, read_meta, restore_params
+from lidarup_jax.diffusion.training import init_train_state
 
 
 def test_export_records_training_files_by_content(tmp_path):

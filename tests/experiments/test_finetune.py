@@ -12,8 +12,8 @@ import jax
 import numpy as np
 
 from helpers import FIXTURES, micro_config
-from lidarup_jax.checkpoint import restore_params, save_checkpoint
-from lidarup_jax.model import init_params
+from lidarup_jax.model.checkpoint import restore_params, save_checkpoint
+from lidarup_jax.model.denoiser import init_params
 
 REPO = Path(__file__).resolve().parents[2]
 

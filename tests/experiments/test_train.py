@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 from helpers import FIXTURES, micro_config
-from lidarup_jax.checkpoint import TrainCheckpointer
-from lidarup_jax.config import config_to_dict, load_config
-from lidarup_jax.training import init_train_state
+from lidarup_jax.model.checkpoint import TrainCheckpointer
+from lidarup_jax.model.config import config_to_dict, load_config
+from lidarup_jax.diffusion.training import init_train_state
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -215,7 +215,7 @@ def test_sigterm_saves_a_checkpoint_before_exit(setup):
 
 
 def test_holdout_real_synthetic_mix_and_init_from(setup, reference, tmp_path):
-    from lidarup_jax.checkpoint import restore_params
+    from lidarup_jax.model.checkpoint import restore_params
 
     ckpt = reference["workdir"] / "checkpoints"
     start = restore_params(ckpt)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 import lidarup_jax.r2dm as r2dm
-from lidarup_jax import r2dm_import
+from lidarup_jax import r2dm as r2dm_import
 
 FIX = Path(__file__).parents[1] / "fixtures" / "r2dm"
 PKG = Path(r2dm.__file__).parent
@@ -17,7 +17,7 @@ LAYERS = ["styles", "archive", "torch_writer", "keys", "cfg", "export", "convert
 
 
 def test_convert_to_directory_saves_and_reports(tmp_path):
-    from lidarup_jax.checkpoint import read_meta, restore_params
+    from lidarup_jax.model.checkpoint import read_meta, restore_params
 
     out = tmp_path / "conv"
     summary = r2dm.convert_to_directory(str(FIX / "r2dm_small.pth"), str(out))
@@ -43,20 +43,20 @@ def test_compat_module_reexports_the_package():
 
 
 def test_python_m_r2dm_import_still_runs():
-    proc = subprocess.run([sys.executable, "-m", "lidarup_jax.r2dm_import", "--help"],
+    proc = subprocess.run([sys.executable, "-m", "lidarup_jax.r2dm", "--help"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
-    assert "python -m lidarup_jax.r2dm_import" in proc.stdout and "--conditional" in proc.stdout
+    assert "python -m lidarup_jax.r2dm" in proc.stdout and "--conditional" in proc.stdout
 
 
 def test_modules_import_only_earlier_layers():
-    assert sorted(LAYERS) == sorted(p.stem for p in PKG.glob("*.py") if p.stem != "__init__")
+    assert sorted(LAYERS) == sorted(p.stem for p in PKG.glob("*.py") if p.stem not in ("__init__", "__main__"))
     for i, name in enumerate(LAYERS):
         tree = ast.parse((PKG / f"{name}.py").read_text())
         for node in ast.walk(tree):  # function-level imports count too
             mods = [a.name for a in node.names] if isinstance(node, ast.Import) else (
                 [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             for mod in mods:
-                assert mod != "lidarup_jax.r2dm_import" and mod != "lidarup_jax.r2dm", (name, mod)
+                assert mod != "lidarup_jax.r2dm" and mod != "lidarup_jax.r2dm", (name, mod)
                 if mod.startswith("lidarup_jax.r2dm."):
                     assert mod.split(".")[2] in LAYERS[:i], f"{name} imports {mod}"

@@ -1,0 +1,1 @@
+"""Sensor geometry: range-image projection (`projection`) and sensor models and presets (`sensors`)."""
