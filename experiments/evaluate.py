@@ -167,10 +167,10 @@ def _build_source(args, spec, geometry):
     if args.data_dir is None:
         raise _Fail("--dataset needs --data-dir (where the TFDS dataset was prepared)")
     try:
-        from lidarup_jax.data.datasets import BUILDERS  # imports tensorflow_datasets: only for --dataset
+        from lidarup_jax.data.datasets import BUILDERS, TfdsSource  # imports tensorflow_datasets: only for --dataset
 
         name = BUILDERS[args.dataset].name if args.dataset in BUILDERS else args.dataset
-        src = sources.TfdsSource(name, args.data_dir, args.split, on_error=on_error)
+        src = TfdsSource(name, args.data_dir, args.split, on_error=on_error)
     except (FileNotFoundError, ValueError) as exc:
         raise _Fail(f"--dataset {args.dataset}: {exc}") from exc
     return src, f"{args.dataset} [{args.split}] ({len(src)} scans) from {args.data_dir}"

@@ -52,7 +52,7 @@ def offset_interpolation(gt, ratio: int, offset: int, method: str, spec):
     the first known row copy it (as rows below the last one do in `baselines.interpolate_rows`)."""
     import numpy as np
 
-    from lidarup_jax import baselines
+    from lidarup_jax.evaluation import baselines
 
     out = baselines.interpolate_rows(gt[:, offset::ratio], ratio, method, spec=spec)
     return out[:, np.clip(np.arange(gt.shape[1]) - offset, 0, None)]

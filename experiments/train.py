@@ -146,9 +146,11 @@ def build_source(args, config):
             description += f" ({len(held_out)} held out: {held_out_names(held_out.files)})"
         train, extra = training_pool(src, repeat_real=args.repeat_real, mix_synthetic=args.mix_synthetic, seed=args.seed)
         return train, description + extra, held_out
-    src = sources.TfdsSource(dataset, args.data_dir, "train", on_error=on_error)
+    from lidarup_jax.data.datasets import TfdsSource  # imports tensorflow_datasets: only for --dataset
+
+    src = TfdsSource(dataset, args.data_dir, "train", on_error=on_error)
     try:
-        held_out = sources.TfdsSource(dataset, args.data_dir, "test", on_error=on_error)
+        held_out = TfdsSource(dataset, args.data_dir, "test", on_error=on_error)
     except (FileNotFoundError, KeyError, ValueError):  # a dataset without a test split
         held_out = None
     if held_out is not None and len(held_out) == 0:

@@ -1,4 +1,4 @@
-"""``lidarup show``: PNG pictures of scans (`lidarup_jax.viz`) or, with ``--rerun``, an
+"""``lidarup show``: PNG pictures of scans (`lidarup_jax.evaluation.viz`) or, with ``--rerun``, an
 interactive Rerun view (`lidarup_jax.io.rerun_view`)."""
 
 from __future__ import annotations

@@ -8,8 +8,7 @@ Segmenters: ``fn(img (B, H, W, 2) normalised) -> (B, H, W) int`` SemanticKITTI t
 loaded from ``module:function`` or ``file.py:function`` (`load_segmenter`); `height_segmenter`
 is a geometric stand-in for testing the plumbing.
 
-`lidarup_jax.data.datasets` (label projection and ``.label`` reading) is imported when a label
-file is first used: it imports tensorflow_datasets, which evaluating plain scans does not need.
+Label projection and ``.label`` reading come from `lidarup_jax.data.labels` (numpy only).
 """
 
 from __future__ import annotations
@@ -24,6 +23,7 @@ from typing import Callable, Mapping, Optional
 import numpy as np
 
 from lidarup_jax.data import formats
+from lidarup_jax.data.labels import label_image, read_label_file
 from lidarup_jax.geometry import projection
 from lidarup_jax.model.config import ImageSpec
 
@@ -47,12 +47,10 @@ def project_labels(points, labels, spec, image=None) -> np.ndarray:
     """Per-point labels -> (H, W) int32 label image; the nearest point of a pixel wins.
 
     The pixel rule is the range image's own (`projection.point_index_image`, through
-    `lidarup_jax.data.datasets.label_image`), so labels and image agree pixel for pixel.
+    `lidarup_jax.data.labels.label_image`), so labels and image agree pixel for pixel.
     Args: points (N, >=4), labels (N,), spec ImageSpec or Sensor, image (H, W, 2) optional
     (its invalid pixels get label 0). Empty pixels are 0.
     """
-    from lidarup_jax.data.datasets import label_image  # tensorflow_datasets: see the module docstring
-
     return label_image(np.asarray(points), np.asarray(labels), spec, image)
 
 
@@ -68,8 +66,6 @@ def attach_labels(element: Mapping, geometry) -> dict:
     label_path = find_label_file(element["path"])
     if label_path is None:
         return element
-    from lidarup_jax.data.datasets import read_label_file  # tensorflow_datasets: see the module docstring
-
     path = Path(element["path"])
     points = formats.read_kitti_bin(path) if path.suffix.lower() == ".bin" else formats.read_points(path)
     raw = read_label_file(label_path, len(points))

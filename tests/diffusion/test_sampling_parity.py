@@ -213,8 +213,24 @@ def test_repaint_replays_r2dm(rp, rp_params):
     t_from, t_to = sampling.repaint_schedule(4, 2, 1)
     traj = np.asarray(traj)[t_to < t_from]
     want = nhwc(rp["return_all"])[1:]
-    errs = [float(np.abs(traj[k] - want[k]).max()) for k in range(7)]
-    assert all(e <= tol for e, tol in zip(errs, REPAINT_TOL)), errs
+    # As for the conditional sampler: at the first call alpha = 5.5e-4, and on the few pixels whose
+    # x0_hat = (x - sigma eps_hat) / alpha the clamp does not catch, float32 rounding of the
+    # network output (a few 1e-6 at one pixel; this network's outputs agree with PyTorch's to
+    # 2.8e-5 at the worst pixel) is multiplied by sigma / alpha = 1,808 and by alpha_s = 0.38.
+    # Measured on one host: one such pixel at 2.2e-3, every other pixel <= 1.1e-4 after step 1.
+    lam = rp["log_snr_grid"]
+    (a_t, s_t), (a_s, _) = diffusion.alpha_sigma(lam[0]), diffusion.alpha_sigma(lam[1])
+    x0_first = (nhwc(rp["net_in"][0]) - float(s_t) * nhwc(rp["eps_hat"][0])) / float(a_t)
+    amplified = np.abs(x0_first) < 1.0
+    assert 0 < amplified.sum() <= 64
+    spread = 4e-6 * float(s_t / a_t * a_s)  # 2.8e-3
+
+    def errors(k):
+        d = np.abs(traj[k] - want[k])
+        return float(d[~amplified].max()), float(d[amplified].max())
+
+    errs = [errors(k) for k in range(7)]
+    assert all(e <= tol and a <= max(tol, spread) for (e, a), tol in zip(errs, REPAINT_TOL)), errs
     assert np.abs(traj[-1] - nhwc(rp["output"])).max() <= 2e-4  # measured 9.6e-5
     assert np.abs(out - nhwc(rp["output_clamped"])).max() <= 2e-4
     # R2DM's known pixels are ~2e-3 off the input (our default, exact_known=True, returns them

@@ -381,5 +381,5 @@ def test_scan_keys_of_a_long_recording_match_per_sample_keys():
     got = jax.random.key_data(cloud.scan_keys(key, idx))
     want = jax.random.key_data(per_sample_keys(key, 1001)[np.array(idx)])
     np.testing.assert_array_equal(got, want)
-    with pytest.raises(ValueError, match=">= 0"):
+    with pytest.raises(ValueError, match=r"scan_keys: scan indices must lie in \[0, 2\*\*31\)"):
         cloud.scan_keys(key, [-1])

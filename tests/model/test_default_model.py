@@ -8,7 +8,8 @@ import jax
 import numpy as np
 
 from helpers import FIXTURES
-from lidarup_jax import baselines, metrics
+from lidarup_jax.evaluation import baselines
+from lidarup_jax.evaluation import metrics
 from lidarup_jax.diffusion import sampling
 from lidarup_jax.model.checkpoint import read_meta, restore_params
 from lidarup_jax.apps.cli import default_checkpoint_path
