@@ -42,6 +42,7 @@ from lidarup_jax.geometry.projection import image_to_points
 from lidarup_jax.geometry.sensors import get_sensor, sparse_spec
 from lidarup_jax.model.checkpoint import CheckpointError, restore_params
 from lidarup_jax.model.config import ImageSpec
+from lidarup_jax.regression import is_regression_model
 
 DEFAULT_STEPS = (1, 2, 4, 8)
 
@@ -62,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_inputs(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, help="conditional model (method 'ours'): a lidarup-jax checkpoint directory")
     p.add_argument("--r2dm-checkpoint", default=None, help="unconditional model (method 'r2dm', RePaint)")
+    p.add_argument("--regress-checkpoint", default=None, help="supervised one-pass model (method 'regress', python -m experiments.regress)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--synthetic", type=int, metavar="N", help="N held-out scans of the built-in generator (seed 1000 + --seed)")
     src.add_argument("--scans-dir", metavar="DIR", help="directory of KITTI-format .bin scans (searched recursively); "
@@ -124,6 +126,8 @@ def _methods(args) -> tuple[str, ...]:
             methods.append("ours")
         if args.r2dm_checkpoint:
             methods.append("r2dm")
+        if args.regress_checkpoint:
+            methods.append("regress")
         return tuple(methods)
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
@@ -132,6 +136,8 @@ def _methods(args) -> tuple[str, ...]:
         raise _Fail("method 'ours' needs --checkpoint (a conditional model)")
     if "r2dm" in args.methods and not args.r2dm_checkpoint:
         raise _Fail("method 'r2dm' needs --r2dm-checkpoint (an unconditional model)")
+    if "regress" in args.methods and not args.regress_checkpoint:
+        raise _Fail("method 'regress' needs --regress-checkpoint (a model of python -m experiments.regress)")
     return tuple(dict.fromkeys(args.methods))
 
 
@@ -188,6 +194,9 @@ def prepare(args) -> dict:
         raise _Fail("--filter-std needs --samples >= 2 (the spread of one sample is 0)")
     params = _restore(args.checkpoint, "--checkpoint") if "ours" in methods else None
     r2dm = _restore(args.r2dm_checkpoint, "--r2dm-checkpoint") if "r2dm" in methods else None
+    regress = _restore(args.regress_checkpoint, "--regress-checkpoint") if "regress" in methods else None
+    if regress is not None and not is_regression_model(regress):
+        raise _Fail(f"--regress-checkpoint {args.regress_checkpoint} is not a regression model (python -m experiments.regress)")
     notes = []
     if params is not None and params.config.masks.unconditional:
         notes.append(f"note: --checkpoint {args.checkpoint} is an unconditional model; 'ours' expects a conditional one")
@@ -199,9 +208,9 @@ def prepare(args) -> dict:
         sensor = get_sensor(args.sensor)
     except ValueError as exc:
         raise _Fail(f"--sensor: {exc}") from exc
-    specs = [p.config.image for p in (params, r2dm) if p is not None]
-    if len(specs) == 2 and specs[0] != specs[1]:
-        raise _Fail(f"the two checkpoints have different image specs: {specs[0]} vs {specs[1]}")
+    specs = [p.config.image for p in (params, r2dm, regress) if p is not None]
+    if any(other != specs[0] for other in specs[1:]):
+        raise _Fail(f"the checkpoints have different image specs: {specs}")
     spec: ImageSpec = specs[0] if specs else sensor.image_spec
     geometry = sensor if sensor.image_spec == spec else spec
     if spec.height % args.ratio:
@@ -225,7 +234,7 @@ def prepare(args) -> dict:
             raise _Fail(f"--segmenter: {exc}") from exc
     source, description = _build_source(args, spec, geometry)
     return {
-        "settings": settings, "params": params, "r2dm": r2dm, "spec": spec, "geometry": geometry,
+        "settings": settings, "params": params, "r2dm": r2dm, "regress": regress, "spec": spec, "geometry": geometry,
         "segmenter": segmenter, "source": source, "description": description, "notes": notes,
     }  # fmt: skip
 
@@ -326,7 +335,7 @@ def _display_name(name: str, info: dict) -> str:
         if info.get("summary") == "mean, filtered":
             label += f", std filter {info['filter_std']:g}"
         return label
-    return {"r2dm": "R2DM (RePaint)"}.get(name, name)
+    return {"r2dm": "R2DM (RePaint)", "regress": "regression (1 pass)", "regress/keep": "regression, no drop"}.get(name, name)
 
 
 def qualitative_figure(example: dict, results: dict, spec, ratio: int):
@@ -340,6 +349,8 @@ def qualitative_figure(example: dict, results: dict, spec, ratio: int):
     chosen += [n for n, e in methods.items() if e["info"].get("summary") == "mean, filtered"][-1:]
     if "r2dm" in methods:
         chosen.append("r2dm")
+    if "regress" in methods:
+        chosen.append("regress")
     sparse = np.asarray(example["gt"])[::ratio]
     s_spec = sparse_spec(spec, ratio)
     in_name = f"input ({sparse.shape[0]}x{sparse.shape[1]})"
@@ -425,7 +436,7 @@ def run(args):
     try:
         output = evaluation.evaluate(
             ctx["source"], s, spec=spec, geometry=ctx["geometry"], params=ctx["params"], r2dm_params=ctx["r2dm"],
-            segmenter=ctx["segmenter"], progress=not args.quiet, log=log, source_description=ctx["description"],
+            models={"regress": ctx["regress"]}, segmenter=ctx["segmenter"], progress=not args.quiet, log=log, source_description=ctx["description"],
         )  # fmt: skip
     except ValueError as exc:  # bad scans (the message names the file), shape mismatches
         raise _Fail(str(exc)) from exc

@@ -62,7 +62,7 @@ def _predictions(entries, params, gt, mask, offset, *, spec, ratio, drop_thresho
     import jax.numpy as jnp
 
     from lidarup_jax import regression
-    from lidarup_jax.prior import column_fill
+    from lidarup_jax.diffusion.prior import column_fill
 
     preds = {}
     for name in entries:
@@ -74,7 +74,7 @@ def _predictions(entries, params, gt, mask, offset, *, spec, ratio, drop_thresho
             s = regression.RegressionSettings(ratio=ratio, drop_threshold=0.0 if name == "regress/keep" else drop_threshold)
             preds[name] = regression.predict_dense(params, gt, mask, s)
         else:  # ours@8: the shipped diffusion model, keys as experiments.evaluate draws them
-            from lidarup_jax import sampling
+            from lidarup_jax.diffusion import sampling
             from lidarup_jax.evaluation import scan_keys
 
             keys = scan_keys(0, "ours", list(scan_indices))[:, 0]
@@ -92,12 +92,12 @@ def score_part(params, images, names, *, ratio=4, offsets=(0,), entries=ENTRY_CH
     import numpy as np
 
     from lidarup_jax import evaluation
-    from lidarup_jax.config import load_config
-    from lidarup_jax.sensors import get_sensor
+    from lidarup_jax.model.config import load_config
+    from lidarup_jax.geometry.sensors import get_sensor
 
     shipped = None
     if "ours@8" in entries:
-        from lidarup_jax.checkpoint import default_checkpoint_path, restore_params
+        from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params
 
         shipped = restore_params(default_checkpoint_path())
     model = params if params is not None else shipped
@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default=None, help="split file (default: the packaged kitti_split.tsv)")
     p.add_argument("--workdir", required=True, help="run directory: checkpoints/, metrics.jsonl, validate_*.json")
     p.add_argument("--steps", type=int, default=3000, help="training steps (the end of the cosine schedule)")
-    p.add_argument("--config", default="tiny", help="base config of the U-Net and image (lidarup_jax.config.load_config)")
+    p.add_argument("--config", default="tiny", help="base config of the U-Net and image (lidarup_jax.model.config.load_config)")
     p.add_argument("--base-channels", type=int, default=None, help="override the U-Net's base width")
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (AdamW, warm-up + cosine)")
     p.add_argument("--warmup", type=int, default=100, help="warm-up steps")
@@ -210,7 +210,7 @@ def load_part(part: str, data_dir, spec, split=None):
     import numpy as np
 
     from lidarup_jax.data import sources, splits
-    from lidarup_jax.sensors import get_sensor
+    from lidarup_jax.geometry.sensors import get_sensor
 
     try:
         files = splits.split_files(part, data_dir, entries=splits.read_split(split))
@@ -230,7 +230,7 @@ def _run_meta(args) -> dict:
 
 
 def _check_resume(ckpt_dir: Path, step: int, meta: dict):
-    from lidarup_jax.checkpoint import read_meta
+    from lidarup_jax.model.checkpoint import read_meta
 
     saved = (read_meta(ckpt_dir, step).get("extra") or {}).get("run")
     if saved is not None and saved != meta:
@@ -242,7 +242,7 @@ def train(args, log=print) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from lidarup_jax.checkpoint import TrainCheckpointer
+    from lidarup_jax.model.checkpoint import TrainCheckpointer
     from lidarup_jax.regression import init_regression_state, regression_train_step
 
     config, settings = _config(args), _settings(args, offsets=args.offsets)
@@ -255,7 +255,7 @@ def train(args, log=print) -> dict:
     meta = _run_meta(args)
     state = init_regression_state(config, jax.random.key(args.seed))
     if args.init_from:
-        from lidarup_jax.training import init_train_state
+        from lidarup_jax.diffusion.training import init_train_state
 
         start, _ = _restore(argparse.Namespace(checkpoint=args.init_from, workdir=None, step=None))
         if start.config.model != config.model or start.config.image != config.image:
@@ -299,7 +299,7 @@ def train(args, log=print) -> dict:
 
 
 def _restore(args):
-    from lidarup_jax.checkpoint import CheckpointError, restore_params
+    from lidarup_jax.model.checkpoint import CheckpointError, restore_params
     from lidarup_jax.regression import is_regression_model
 
     path = Path(args.checkpoint) if args.checkpoint else Path(args.workdir) / "checkpoints"
@@ -315,11 +315,11 @@ def _restore(args):
 
 
 def validate(args, log=print) -> dict:
-    from lidarup_jax.checkpoint import read_meta
+    from lidarup_jax.model.checkpoint import read_meta
 
     needs_model = any(e.startswith("regress") for e in args.entries)
     params, path = _restore(args) if needs_model else (None, None)
-    from lidarup_jax.config import load_config
+    from lidarup_jax.model.config import load_config
 
     spec = params.config.image if params is not None else load_config(args.config).image
     images, names = load_part(args.part, args.data_dir, spec, args.split)
@@ -340,10 +340,10 @@ def validate(args, log=print) -> dict:
 
 
 def export(args, log=print) -> Path:
-    from lidarup_jax.checkpoint import save_checkpoint
+    from lidarup_jax.model.checkpoint import save_checkpoint
 
     params, path = _restore(args)
-    from lidarup_jax.checkpoint import read_meta
+    from lidarup_jax.model.checkpoint import read_meta
 
     meta = read_meta(path, args.step)
     dest = save_checkpoint(args.export, params, step=int(meta.get("step", 0)),

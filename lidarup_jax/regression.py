@@ -7,7 +7,7 @@ fixed bias. Inputs and outputs, per pixel:
 
 * ``x`` (3 data channels): the known pixels (depth, reflectance; 0 where generated) and the
   mask (+1 generated, −1 known);
-* ``prior`` (3 channels, the residual model's second input): `lidarup_jax.prior.column_fill` of
+* ``prior`` (3 channels, the residual model's second input): `lidarup_jax.diffusion.prior.column_fill` of
   the known pixels (validity-aware linear interpolation, method ``fill``) and its validity
   (+1 valid, −1 no return);
 * output (3 channels): a depth and a reflectance residual added to ``fill`` (normalised
@@ -19,7 +19,7 @@ below ``drop_threshold`` the prediction is "no return" (−1, −1), which is wh
 protocol rewards on ray drop; ``drop_threshold = 0`` keeps every pixel fill-like, which is what
 ``masked`` rewards (it only scores pixels whose truth has a return). Known rows are copied bit
 for bit. Images follow the project's conventions: (B, H, W, 2) NHWC, normalised log-depth and
-reflectance in [−1, 1], invalid = −1 (as `lidarup_jax.sampling.upsample`'s output).
+reflectance in [−1, 1], invalid = −1 (as `lidarup_jax.diffusion.sampling.upsample`'s output).
 
     config = regression_config("tiny")
     state = init_regression_state(config, jax.random.key(0))
@@ -267,7 +267,7 @@ def regression_train_step(state: TrainState, images, settings: RegressionSetting
     updates, opt_state = make_optimizer(state.config.train).update(grads, state.opt_state, state.weights)
     weights = optax.apply_updates(state.weights, updates)
     new = state.replace(step=state.step + 1, weights=weights, ema_weights=_ema(state, weights), opt_state=opt_state, key=key)
-    return new, {"loss": loss, "grad_norm": optax.global_norm(grads), **aux}
+    return new, {"loss": loss, "grad_norm": optax.tree.norm(grads), **aux}
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))

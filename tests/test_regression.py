@@ -6,11 +6,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FIXTURES
 
 from lidarup_jax import regression as R
-from lidarup_jax.config import ImageSpec, ModelConfig, load_config
+from lidarup_jax.data.sources import BinDirectorySource
+from lidarup_jax.evaluation import EvalSettings, evaluate
+from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params
+from lidarup_jax.model.config import ImageSpec, ModelConfig, load_config
 from lidarup_jax.model.denoiser import init_params
-from lidarup_jax.prior import column_fill
+from lidarup_jax.diffusion.prior import column_fill
 
 SPEC = ImageSpec(height=8, width=32)
 SETTINGS = R.RegressionSettings(crop_width=16, batch_size=2)
@@ -124,3 +128,17 @@ def test_bad_inputs_are_refused():
         R.RegressionSettings(depth_loss="l2")
     with pytest.raises(ValueError, match="init_regression_state"):
         R.init_regression_state(load_config("tiny"), jax.random.key(0))
+
+
+def test_shipped_regression_model_beats_fill_on_an_unseen_place():
+    """The shipped one-pass model (trained on the split's train scenes only) against `fill` on
+    SemanticKITTI 000720, a validation-part scan of another place, at 4x under both protocols."""
+    params = restore_params(default_checkpoint_path(model="regression"))
+    assert R.is_regression_model(params)
+    source = BinDirectorySource(FIXTURES / "lidar" / "semantickitti_hdl64e", params.config.image)
+    settings = EvalSettings(ratio=4, methods=("fill", "regress"), steps=(1,), point_metrics=False, example_scans=0)
+    res = evaluate(source, settings, spec=params.config.image, models={"regress": params}, progress=False).results
+    m = res["methods"]
+    assert m["regress/keep"]["masked"]["depth_mae_m"] < m["fill"]["masked"]["depth_mae_m"]
+    assert m["regress"]["seed"]["depth_mae_m"] < 0.95 * m["fill"]["seed"]["depth_mae_m"]
+    assert m["regress"]["seed"]["reflectance_mae"] < m["fill"]["seed"]["reflectance_mae"]

@@ -11,6 +11,9 @@ which result entries it makes, which model it needs).
   the mean of K samples (``"ours@N/mean{K}"``, `lidarup_jax.diffusion.summary.summarize_samples`)
   and with ``filter_std`` that mean with uncertain pixels dropped (``"ours@N/mean{K}/filtered"``,
   `lidarup_jax.diffusion.summary.filter_uncertain`).
+* ``regress`` — the supervised one-pass network (`lidarup_jax.regression`, the paper's group II):
+  entry ``"regress"`` says "no return" where its validity probability is < 0.5, and
+  ``"regress/keep"`` never drops a generated pixel (1 network evaluation each, no key).
 * ``r2dm`` — an unconditional model with RePaint (`sampling.sample_repaint`; 32 steps × 10
   resamples, jump 1 → 311 network evaluations by default), entry ``"r2dm"``.
 
@@ -37,6 +40,7 @@ from lidarup_jax.evaluation.inputs import generated_mask
 from lidarup_jax.evaluation.keys import KEY_TAGS
 from lidarup_jax.evaluation.sampled import repaint_nfe, sample_ours, sample_r2dm
 from lidarup_jax.model.config import ImageSpec
+from lidarup_jax.regression import RegressionSettings, predict_dense
 
 __all__ = [
     "Batch",
@@ -194,6 +198,21 @@ def _r2dm_predict(batch: Batch, settings, params) -> dict:
     return {"r2dm": Prediction(pred, time.perf_counter() - t0)}
 
 
+def _regress_entries(settings) -> list:
+    info = {"method": "regress", "group": "regression", "nfe": 1}
+    return [("regress", {**info, "drop_threshold": 0.5}), ("regress/keep", {**info, "drop_threshold": 0.0})]
+
+
+def _regress_predict(batch: Batch, settings, params) -> dict:
+    out = {}
+    for name, threshold in (("regress", 0.5), ("regress/keep", 0.0)):
+        t0 = time.perf_counter()
+        pred = predict_dense(params, batch.padded(batch.gt), batch.padded(batch.generated),
+                             RegressionSettings(ratio=settings.ratio, drop_threshold=threshold))  # fmt: skip
+        out[name] = Prediction(np.asarray(pred)[: batch.gt.shape[0]], time.perf_counter() - t0)
+    return out
+
+
 def _interpolation(name: str, label: str) -> Method:
     return Method(
         group="interpolation", table_group="I", label=label,
@@ -208,6 +227,8 @@ REGISTRY: dict[str, Method] = {
     "fill": _interpolation("fill", "Validity-aware linear"),
     "ours": Method(group="diffusion", table_group="III", label="Ours", entries=_ours_entries, predict=_ours_predict,
                    model="a conditional checkpoint (params)"),  # fmt: skip
+    "regress": Method(group="regression", table_group="II", label="Regression (one pass)", entries=_regress_entries,
+                      predict=_regress_predict, model="a regression checkpoint (models={'regress': params})"),  # fmt: skip
     "r2dm": Method(group="diffusion", table_group="III", label="R2DM (RePaint)", entries=_r2dm_entries, predict=_r2dm_predict,
                    model="an unconditional checkpoint (r2dm_params)"),  # fmt: skip
 }

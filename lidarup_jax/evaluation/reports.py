@@ -64,6 +64,8 @@ def _method_label(name: str, info: Mapping) -> str:
         label += f" (mean of {info['samples']})"
     elif info.get("summary") == "mean, filtered":
         label += f" (mean of {info['samples']}, std filter {info['filter_std']:g})"
+    elif info.get("method") == "regress" and info.get("drop_threshold") == 0.0:
+        label += " (never drops)"
     return label
 
 
@@ -127,8 +129,8 @@ def results_to_markdown(results: Mapping) -> str:
         lines += _table(results["methods"], protocol)
     lines += [
         "",
-        "Group I: row interpolation of the range image; group III: diffusion models (the paper's group II, "
-        "supervised ILN / LiDAR-SR, is not implemented). NFE: network evaluations per scan. Best value per column in bold.",
+        "Group I: row interpolation of the range image; group II: supervised one-pass networks (ILN / LiDAR-SR "
+        "style; `regress`); group III: diffusion models. NFE: network evaluations per scan. Best value per column in bold.",
         "",
     ]
     return "\n".join(lines)

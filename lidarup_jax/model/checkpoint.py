@@ -125,7 +125,7 @@ def _resolve_step(path, step):
 
 
 TRAIN_SUBDIR = "checkpoints"  # where a training work directory keeps its checkpoints
-_ASSET = ("assets", "default_model")
+SHIPPED_MODELS = {"diffusion": ("assets", "default_model"), "regression": ("assets", "regression_model")}
 
 
 def locate_checkpoint(path) -> Path:
@@ -141,13 +141,17 @@ def _assets_root():
     return resources.files("lidarup_jax")
 
 
-def default_checkpoint_path(*, must_exist: bool = True) -> Path:
-    """The model shipped with the package: ``lidarup_jax/assets/default_model`` (an orbax checkpoint).
+def default_checkpoint_path(*, must_exist: bool = True, model: str = "diffusion") -> Path:
+    """A model shipped with the package (an orbax checkpoint): ``model="diffusion"`` is
+    ``lidarup_jax/assets/default_model`` (the conditional diffusion model), ``"regression"`` is
+    ``lidarup_jax/assets/regression_model`` (the one-pass supervised model, `lidarup_jax.regression`).
 
     Raises:
       FileNotFoundError: (with ``must_exist``) when the package was installed without it.
     """
-    node = _assets_root().joinpath(*_ASSET)
+    if model not in SHIPPED_MODELS:
+        raise ValueError(f"default_checkpoint_path: unknown model {model!r}; shipped: {tuple(SHIPPED_MODELS)}")
+    node = _assets_root().joinpath(*SHIPPED_MODELS[model])
     path = Path(os.fspath(node)) if isinstance(node, os.PathLike) else None
     if path is None:
         raise FileNotFoundError(

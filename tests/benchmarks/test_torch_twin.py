@@ -45,9 +45,9 @@ def test_denoise_matches_ours(model):
         ours = denoise(params, x[..., :2], lam, prior=x[..., 2:])
     twin = torch_twin.twin_from_params(params)
     with torch.no_grad():
-        out = twin(_nchw(x), torch.from_numpy(np.asarray(lam))).numpy().transpose(0, 2, 3, 1)
+        out = twin(_nchw(x), torch.from_numpy(np.array(lam))).numpy().transpose(0, 2, 3, 1)
         out_cl = twin.to(memory_format=torch.channels_last)(
-            _nchw(x).contiguous(memory_format=torch.channels_last), torch.from_numpy(np.asarray(lam))).numpy()
+            _nchw(x).contiguous(memory_format=torch.channels_last), torch.from_numpy(np.array(lam))).numpy()
     assert float(np.max(np.abs(ours))) > 0.1  # every layer carries signal
     np.testing.assert_allclose(out, np.asarray(ours), atol=1e-4, rtol=0)
     np.testing.assert_allclose(out_cl.transpose(0, 2, 3, 1), np.asarray(ours), atol=1e-4, rtol=0)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from experiments import regress
-from lidarup_jax.checkpoint import restore_params
-from lidarup_jax.config import ImageSpec, ModelConfig, config_to_dict, load_config
+from lidarup_jax.model.checkpoint import restore_params
+from lidarup_jax.model.config import ImageSpec, ModelConfig, config_to_dict, load_config
 from lidarup_jax.data import splits, synthetic_scan
 from lidarup_jax.regression import is_regression_model
 
