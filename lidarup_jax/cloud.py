@@ -41,6 +41,7 @@ import numpy as np
 
 from lidarup_jax.checks import positive_int
 from lidarup_jax.diffusion.keys import scan_keys
+from lidarup_jax.diffusion.masks import upsample_mask
 from lidarup_jax.diffusion.sampling import upsample_samples
 from lidarup_jax.diffusion.summary import summarize_samples
 from lidarup_jax.geometry.projection import (
@@ -53,6 +54,7 @@ from lidarup_jax.geometry.projection import (
     thin_rows,
 )
 from lidarup_jax.geometry.sensors import get_sensor, sparse_sensor
+from lidarup_jax.regression import is_regression_model, predict_dense
 
 __all__ = [
     "GeometryError",
@@ -414,6 +416,9 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
         rows = [None] * len(clouds)
     if len(rows) != len(clouds):
         raise ValueError(f"upsample_clouds: rows for {len(rows)} scans, got {len(clouds)} scans")
+    regression = is_regression_model(params)
+    if regression and samples > 1:
+        raise ValueError("upsample_clouds: the regression model is deterministic (one pass); use samples=1")
     preps = [prepare_scan(np.asarray(c), geom, r) for c, r in zip(clouds, rows)]
     b = len(preps)
     if keys is None:
@@ -424,8 +429,21 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
     if pad_to is not None and pad_to > b:
         x = np.concatenate([x, np.repeat(x[-1:], pad_to - b, axis=0)])
         keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad_to - b, axis=0)])
-    out = np.asarray(upsample_samples(params, x, steps=steps, num_samples=samples, key=keys, ratio=geom.ratio))
+    if regression:
+        out = regression_samples(params, x, geom.ratio)
+    else:
+        out = np.asarray(upsample_samples(params, x, steps=steps, num_samples=samples, key=keys, ratio=geom.ratio))
     return [_finish_cloud(p, np.asarray(c).shape[0], out[:, i], geom) for i, (p, c) in enumerate(zip(preps, clouds))]
+
+
+def regression_samples(params, sparse: np.ndarray, ratio: int) -> np.ndarray:
+    """(B, 1, H, W, 2): the one-pass regression model's prediction from (B, H/r, W, 2) sparse
+    rows (placed at rows 0, r, 2r, ...; "no return" where its validity probability is < 0.5)."""
+    b, h, w, c = sparse.shape
+    dense = np.full((b, h * ratio, w, c), -1.0, np.float32)
+    dense[:, ::ratio] = sparse
+    mask = upsample_mask(h * ratio, w, ratio)[None]
+    return np.asarray(predict_dense(params, dense, mask))[:, None]
 
 
 def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, steps: int = 8, samples: int = 1,

@@ -123,6 +123,8 @@ def _cmd_upsample(args) -> int:
     positive("--ratio", args.ratio, 2)
     positive("--batch-size", args.batch_size)
     positive("--samples", args.samples, 2)
+    if args.model == "regression" and args.samples:
+        raise CLIError("--samples: the regression model is deterministic (one network pass); leave --samples out")
     if any(is_recording(p) for p in args.inputs):  # ROS bags / MCAP: recording in, recording out
         return upsample_recording_command(args)
     return upsample_files(args)
@@ -239,6 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "capture (each revolution becomes OUTDIR/<capture>_<index>.ply)")
     u.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
     u.add_argument("--checkpoint", metavar="CKPT", help="lidarup-jax checkpoint directory (default: the packaged model)")
+    u.add_argument("--model", choices=("diffusion", "regression"), default="diffusion",
+                   help="packaged model used without --checkpoint: the conditional diffusion model (default) or the "
+                   "one-pass regression model (deterministic: no --steps/--samples/--seed; lower depth error on real scans)")
     u.add_argument("--mode", choices=("auto", "sparse", "thin"), default="auto",
                    help="sparse: a real sensor with few beams; thin: thin a dense scan; auto (default): sparse when "
                    "the sensor has fewer beams than the model has rows, thin when as many")

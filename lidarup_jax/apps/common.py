@@ -66,11 +66,12 @@ def quiet_absl():
         logger.setLevel(old)
 
 
-def load_model(checkpoint: Optional[str]):
-    """(ModelParams, path) from --checkpoint or the default model; CLIError on any problem."""
+def load_model(checkpoint: Optional[str], model: str = "diffusion"):
+    """(ModelParams, path) from --checkpoint or the packaged `model` ("diffusion" or "regression",
+    see `default_checkpoint_path`); CLIError on any problem."""
     if checkpoint is None:
         try:
-            path = default_checkpoint_path()
+            path = default_checkpoint_path(model=model)
         except FileNotFoundError as exc:
             raise CLIError(str(exc)) from None
     else:
@@ -117,7 +118,7 @@ def positive(name, value, minimum=1):
 def model_for(args, sensor, *, report_needs_thin: bool = False):
     """(params prepared for the geometry, geometry) of --checkpoint / --sensor / --mode / --ratio,
     with the notes printed and the compilation cache enabled."""
-    params, ckpt_path = load_model(args.checkpoint)
+    params, ckpt_path = load_model(args.checkpoint, getattr(args, "model", None) or "diffusion")
     geom = plan_geometry(params.config, sensor, args.mode, args.ratio, checkpoint_name=f"checkpoint {ckpt_path}")
     if report_needs_thin and args.report and geom.mode != "thin":
         raise CLIError("--report compares generated rows with the scan itself and needs --mode thin")

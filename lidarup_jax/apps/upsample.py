@@ -16,6 +16,7 @@ import jax
 from lidarup_jax.apps import common
 from lidarup_jax.cloud import Geometry, prepare_scan, scan_keys, upsample_clouds
 from lidarup_jax.data.formats import PointCloudFormatError, detect_format, read_points
+from lidarup_jax.regression import is_regression_model
 
 __all__ = ["upsample_files", "plan_outputs"]
 
@@ -153,8 +154,9 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
         bar.close()
     total = time.perf_counter() - t_start
     if not args.quiet:
+        how = "one network pass" if is_regression_model(params) else f"{args.steps} steps"
         print(f"{common.PROG}: {tally.written} of {tally.written + failed} file(s) written to {args.output} "
-              f"({tally.points_out:,} points), {total:.1f} s; sampling {tally.t_sampling:.1f} s ({args.steps} steps, "
+              f"({tally.points_out:,} points), {total:.1f} s; sampling {tally.t_sampling:.1f} s ({how}, "
               f"batch {batch} x {k} sample(s), the first batch includes compilation)")
         common.print_mae_summary(tally.maes, tally.base_maes)
     return failed

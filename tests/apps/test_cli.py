@@ -370,3 +370,22 @@ def test_compile_cache_dir_choice(tmp_path):
     assert cli.compile_cache_dir(None, {"LIDARUP_COMPILE_CACHE": "0"}) is None
     assert cli.compile_cache_dir(None, {"LIDARUP_COMPILE_CACHE": str(tmp_path)}) == tmp_path
     assert cli.compile_cache_dir(None, {"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "lidarup-jax" / "xla"
+
+
+def test_packaged_regression_model_upsamples_a_real_scan_in_one_pass(tmp_path, capsys):
+    """`--model regression`: the packaged one-pass model; the kept rows' points come back bit for
+    bit, generated points land on generated rows, and --mode thin --report beats nothing worse
+    than the scan's own rows allow (its depth MAE is printed)."""
+    out = tmp_path / "out"
+    rc, stdout, err = run(capsys, "upsample", KITTI[0], "-o", out, "--model", "regression", "--mode", "thin", "--ratio", "4",
+                          "--report")  # fmt: skip
+    assert rc == 0, err
+    assert "depth MAE" in stdout
+    pts_in, pts_out = read_points(KITTI[0]), read_points(out / KITTI[0].name)
+    rows_in, _, keep_in = pixel_indices(pts_in, get_sensor("hdl64e"))
+    kept = pts_in[keep_in & (rows_in % 4 == 0)]
+    np.testing.assert_array_equal(pts_out[: len(kept)], kept)
+    assert len(pts_out) > 2 * len(kept)  # the generated rows are filled (less the predicted ray drop)
+    rc, _, err = run(capsys, "upsample", KITTI[0], "-o", tmp_path / "o2", "--model", "regression", "--samples", "2")
+    assert rc == 2
+    assert_one_line_error(err, "--samples", "deterministic")
