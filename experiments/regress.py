@@ -31,6 +31,34 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lidarup_jax import evaluation, regression
+from lidarup_jax.data import sources, splits
+from lidarup_jax.diffusion import sampling
+from lidarup_jax.diffusion.prior import column_fill
+from lidarup_jax.diffusion.training import init_train_state
+from lidarup_jax.evaluation import baselines, scan_keys
+from lidarup_jax.geometry.sensors import get_sensor
+from lidarup_jax.model.checkpoint import (
+    CheckpointError,
+    TrainCheckpointer,
+    default_checkpoint_path,
+    read_meta,
+    restore_params,
+    save_checkpoint,
+)
+from lidarup_jax.model.config import load_config
+from lidarup_jax.regression import (
+    RegressionSettings,
+    init_regression_state,
+    is_regression_model,
+    regression_config,
+    regression_train_step,
+)
+
 ENTRY_CHOICES = ("nearest", "bilinear", "fill", "regress", "regress/keep", "ours@8")
 _TABLE = (("masked", "depth_mae_m", "masked depth MAE [m]"), ("seed", "depth_mae_m", "seed depth MAE [m]"),
           ("masked", "chamfer_mean_m", "masked Chamfer [m]"), ("masked", "voxel_tulip_f1", "masked voxel F1"),
@@ -50,32 +78,25 @@ class _Fail(Exception):
 def offset_interpolation(gt, ratio: int, offset: int, method: str, spec):
     """nearest / bilinear from rows offset, offset + r, ... of (B, H, W, 2) ``gt``; rows above
     the first known row copy it (as rows below the last one do in `baselines.interpolate_rows`)."""
-    import numpy as np
-
-    from lidarup_jax.evaluation import baselines
-
     out = baselines.interpolate_rows(gt[:, offset::ratio], ratio, method, spec=spec)
     return out[:, np.clip(np.arange(gt.shape[1]) - offset, 0, None)]
 
 
 def _predictions(entries, params, gt, mask, offset, *, spec, ratio, drop_threshold, scan_indices, shipped):
-    import jax.numpy as jnp
-
-    from lidarup_jax import regression
-    from lidarup_jax.diffusion.prior import column_fill
-
     preds = {}
+    wanted = [n for n in entries if n.startswith("regress")]
+    if wanted:  # every regression reading from one network pass
+        thresholds = [0.0 if n == "regress/keep" else drop_threshold for n in wanted]
+        settings = regression.RegressionSettings(ratio=ratio)
+        preds.update(zip(wanted, regression.predict_readings(params, gt, mask, thresholds, settings)))
     for name in entries:
         if name in ("nearest", "bilinear"):
             preds[name] = offset_interpolation(jnp.asarray(gt), ratio, offset, name, spec)
         elif name == "fill":
             preds[name] = column_fill(gt, mask, spec)
         elif name.startswith("regress"):
-            s = regression.RegressionSettings(ratio=ratio, drop_threshold=0.0 if name == "regress/keep" else drop_threshold)
-            preds[name] = regression.predict_dense(params, gt, mask, s)
+            continue  # above
         else:  # ours@8: the shipped diffusion model, keys as experiments.evaluate draws them
-            from lidarup_jax.diffusion import sampling
-            from lidarup_jax.evaluation import scan_keys
 
             keys = scan_keys(0, "ours", list(scan_indices))[:, 0]
             preds[name] = sampling.inpaint(shipped, gt, mask, steps=8, key=keys)
@@ -89,16 +110,8 @@ def score_part(params, images, names, *, ratio=4, offsets=(0,), entries=ENTRY_CH
     Returns ``{entry: {"masked": {...}, "seed": {...}, "per_offset": {r0: {"masked", "seed"}}}}``
     with `lidarup_jax.evaluation.entry_result`'s metrics (the top level is the mean over offsets).
     """
-    import numpy as np
-
-    from lidarup_jax import evaluation
-    from lidarup_jax.model.config import load_config
-    from lidarup_jax.geometry.sensors import get_sensor
-
     shipped = None
     if "ours@8" in entries:
-        from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params
-
         shipped = restore_params(default_checkpoint_path())
     model = params if params is not None else shipped
     spec = model.config.image if model is not None else load_config("tiny").image
@@ -183,8 +196,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _settings(args, *, offsets=None):
-    from lidarup_jax.regression import RegressionSettings
-
     r = args.ratio
     return RegressionSettings(
         ratio=r, row_offsets=tuple(offsets if offsets is not None else range(r)),
@@ -194,8 +205,6 @@ def _settings(args, *, offsets=None):
 
 
 def _config(args):
-    from lidarup_jax.regression import regression_config
-
     return regression_config(
         args.config, base_channels=args.base_channels, learning_rate=args.lr, warmup_steps=args.warmup,
         total_steps=args.steps, batch_size=args.batch_size, ema_decay=args.ema_decay, ema_every=1, ema_start=0,
@@ -207,11 +216,6 @@ def _config(args):
 def load_part(part: str, data_dir, spec, split=None):
     """(images (N, H, W, 2) float32, file names) of one part of the split under ``data_dir``,
     projected as `experiments.evaluate` projects scan files for a model of image ``spec``."""
-    import numpy as np
-
-    from lidarup_jax.data import sources, splits
-    from lidarup_jax.geometry.sensors import get_sensor
-
     try:
         files = splits.split_files(part, data_dir, entries=splits.read_split(split))
     except splits.SplitError as exc:
@@ -230,8 +234,6 @@ def _run_meta(args) -> dict:
 
 
 def _check_resume(ckpt_dir: Path, step: int, meta: dict):
-    from lidarup_jax.model.checkpoint import read_meta
-
     saved = (read_meta(ckpt_dir, step).get("extra") or {}).get("run")
     if saved is not None and saved != meta:
         diff = {k: (saved.get(k), v) for k, v in meta.items() if saved.get(k) != v}
@@ -239,12 +241,6 @@ def _check_resume(ckpt_dir: Path, step: int, meta: dict):
 
 
 def train(args, log=print) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    from lidarup_jax.model.checkpoint import TrainCheckpointer
-    from lidarup_jax.regression import init_regression_state, regression_train_step
-
     config, settings = _config(args), _settings(args, offsets=args.offsets)
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -255,8 +251,6 @@ def train(args, log=print) -> dict:
     meta = _run_meta(args)
     state = init_regression_state(config, jax.random.key(args.seed))
     if args.init_from:
-        from lidarup_jax.diffusion.training import init_train_state
-
         start, _ = _restore(argparse.Namespace(checkpoint=args.init_from, workdir=None, step=None))
         if start.config.model != config.model or start.config.image != config.image:
             raise _Fail(f"--init-from {args.init_from}: another network or image geometry than --config / --base-channels")
@@ -299,9 +293,6 @@ def train(args, log=print) -> dict:
 
 
 def _restore(args):
-    from lidarup_jax.model.checkpoint import CheckpointError, restore_params
-    from lidarup_jax.regression import is_regression_model
-
     path = Path(args.checkpoint) if args.checkpoint else Path(args.workdir) / "checkpoints"
     if not path.exists():
         raise _Fail(f"{path}: no such checkpoint directory")
@@ -315,11 +306,8 @@ def _restore(args):
 
 
 def validate(args, log=print) -> dict:
-    from lidarup_jax.model.checkpoint import read_meta
-
     needs_model = any(e.startswith("regress") for e in args.entries)
     params, path = _restore(args) if needs_model else (None, None)
-    from lidarup_jax.model.config import load_config
 
     spec = params.config.image if params is not None else load_config(args.config).image
     images, names = load_part(args.part, args.data_dir, spec, args.split)
@@ -340,10 +328,7 @@ def validate(args, log=print) -> dict:
 
 
 def export(args, log=print) -> Path:
-    from lidarup_jax.model.checkpoint import save_checkpoint
-
     params, path = _restore(args)
-    from lidarup_jax.model.checkpoint import read_meta
 
     meta = read_meta(path, args.step)
     dest = save_checkpoint(args.export, params, step=int(meta.get("step", 0)),

@@ -41,7 +41,6 @@ import numpy as np
 
 from lidarup_jax.checks import positive_int
 from lidarup_jax.diffusion.keys import scan_keys
-from lidarup_jax.diffusion.masks import upsample_mask
 from lidarup_jax.diffusion.sampling import upsample_samples
 from lidarup_jax.diffusion.summary import summarize_samples
 from lidarup_jax.geometry.projection import (
@@ -54,7 +53,7 @@ from lidarup_jax.geometry.projection import (
     thin_rows,
 )
 from lidarup_jax.geometry.sensors import get_sensor, sparse_sensor
-from lidarup_jax.regression import is_regression_model, predict_dense
+from lidarup_jax.regression import is_regression_model, predict
 
 __all__ = [
     "GeometryError",
@@ -439,11 +438,7 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
 def regression_samples(params, sparse: np.ndarray, ratio: int) -> np.ndarray:
     """(B, 1, H, W, 2): the one-pass regression model's prediction from (B, H/r, W, 2) sparse
     rows (placed at rows 0, r, 2r, ...; "no return" where its validity probability is < 0.5)."""
-    b, h, w, c = sparse.shape
-    dense = np.full((b, h * ratio, w, c), -1.0, np.float32)
-    dense[:, ::ratio] = sparse
-    mask = upsample_mask(h * ratio, w, ratio)[None]
-    return np.asarray(predict_dense(params, dense, mask))[:, None]
+    return np.asarray(predict(params, sparse, ratio))[:, None]
 
 
 def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, steps: int = 8, samples: int = 1,

@@ -46,7 +46,7 @@ import optax
 
 from lidarup_jax.diffusion.prior import column_fill
 from lidarup_jax.diffusion.training import TrainState, init_train_state, make_optimizer
-from lidarup_jax.geometry.projection import validity_threshold
+from lidarup_jax.geometry.projection import row_is_kept, validity_threshold
 from lidarup_jax.model.config import Config, load_config
 from lidarup_jax.model.denoiser import denoise, init_params
 from lidarup_jax.model.params import ModelParams
@@ -65,6 +65,7 @@ __all__ = [
     "init_regression_state",
     "regression_train_step",
     "predict_dense",
+    "predict_readings",
     "predict",
 ]
 
@@ -138,10 +139,10 @@ def is_regression_model(params: ModelParams) -> bool:
 
 
 def row_mask(height: int, ratio: int, offset=0):
-    """(H,) float32 (or (B, H) for a (B,) ``offset``): 1 on generated rows, i.e. (i − r0) mod r != 0."""
-    rows = jnp.arange(height)
-    offset = jnp.asarray(offset)
-    return (((rows - offset[..., None]) % ratio) != 0).astype(jnp.float32)
+    """(H,) float32 (or (B, H) for a (B,) ``offset``): 1 on generated rows, i.e. (i − r0) mod r != 0
+    (`lidarup_jax.geometry.projection.row_is_kept` shifted by the offset r0)."""
+    rows = jnp.arange(height) - jnp.asarray(offset)[..., None]
+    return (~row_is_kept(rows, jnp.asarray(ratio))).astype(jnp.float32)
 
 
 def network_inputs(known, mask, spec):
@@ -270,14 +271,31 @@ def regression_train_step(state: TrainState, images, settings: RegressionSetting
     return new, {"loss": loss, "grad_norm": optax.tree.norm(grads), **aux}
 
 
-@functools.partial(jax.jit, static_argnames=("settings",))
-def _predict_masked(params: ModelParams, known, mask, settings: RegressionSettings):
+def _logit(p: float) -> float:
+    return math.log(p) - math.log1p(-p) if p < 1.0 else math.inf
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "thresholds"))
+def _predict_masked(params: ModelParams, known, mask, settings: RegressionSettings, thresholds: tuple[float, ...]):
+    """One network pass, read at each drop threshold: a tuple of (B, H, W, 2) images."""
     fill, out, prior = forward(params, known, mask, settings)
     image, logit = decode(fill, out, prior, settings)
-    if settings.drop_threshold > 0.0:
-        cut = math.log(settings.drop_threshold) - math.log1p(-settings.drop_threshold) if settings.drop_threshold < 1.0 else math.inf
-        image = jnp.where((logit < cut)[..., None], -1.0, image)
-    return jnp.where(mask[..., None] > 0.5, image, jnp.asarray(known, jnp.float32))
+    generated = mask[..., None] > 0.5
+    known = jnp.asarray(known, jnp.float32)
+    readings = []
+    for threshold in thresholds:
+        read = jnp.where((logit < _logit(threshold))[..., None], -1.0, image) if threshold > 0.0 else image
+        readings.append(jnp.where(generated, read, known))
+    return tuple(readings)
+
+
+def _checked(params, image, mask, where: str):
+    if not isinstance(params, ModelParams) or not is_regression_model(params):
+        raise ValueError(f"{where}: params is not a regression model (3 data channels, column_fill prior)")
+    image = jnp.asarray(image, jnp.float32)
+    if image.ndim != 4 or image.shape[-1] != 2:
+        raise ValueError(f"{where}: image must be (B, H, W, 2), got {tuple(image.shape)}")
+    return image, jnp.broadcast_to(jnp.asarray(mask, jnp.float32), image.shape[:3])
 
 
 def predict_dense(params: ModelParams, image, mask, settings: RegressionSettings = RegressionSettings()):
@@ -289,13 +307,19 @@ def predict_dense(params: ModelParams, image, mask, settings: RegressionSettings
     Returns:
       (B, H, W, 2) float32 normalised image, invalid = −1.
     """
-    if not isinstance(params, ModelParams) or not is_regression_model(params):
-        raise ValueError("predict_dense: params is not a regression model (3 data channels, column_fill prior)")
-    image = jnp.asarray(image, jnp.float32)
-    if image.ndim != 4 or image.shape[-1] != 2:
-        raise ValueError(f"predict_dense: image must be (B, H, W, 2), got {tuple(image.shape)}")
-    mask = jnp.broadcast_to(jnp.asarray(mask, jnp.float32), image.shape[:3])
-    return _predict_masked(params, image, mask, settings)
+    image, mask = _checked(params, image, mask, "predict_dense")
+    return _predict_masked(params, image, mask, settings, (settings.drop_threshold,))[0]
+
+
+def predict_readings(params: ModelParams, image, mask, thresholds, settings: RegressionSettings = RegressionSettings()):
+    """`predict_dense` at several drop thresholds from ONE network pass: a tuple of (B, H, W, 2)
+    images, one per threshold in ``thresholds`` (0 = never drop); ``settings.drop_threshold`` is
+    not used."""
+    thresholds = tuple(float(t) for t in thresholds)
+    if not thresholds or any(not 0.0 <= t <= 1.0 for t in thresholds):
+        raise ValueError(f"predict_readings: thresholds must be a non-empty list in [0, 1], got {thresholds}")
+    image, mask = _checked(params, image, mask, "predict_readings")
+    return _predict_masked(params, image, mask, settings, thresholds)
 
 
 def predict(params: ModelParams, sparse_img, ratio: int = 4, *, settings: RegressionSettings | None = None, offset: int = 0):

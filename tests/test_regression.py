@@ -70,6 +70,14 @@ def test_row_offset_and_drop_threshold():
     gen = np.asarray(R.row_mask(SPEC.height, 4)) > 0
     assert np.all(np.asarray(dropped)[:, gen] == -1.0)
     assert np.mean(np.asarray(kept)[:, gen] == -1.0) < 0.5
+    # both readings from one pass equal the two single-threshold predictions
+    dense = jnp.where(jnp.asarray(gen)[None, :, None, None], -1.0, gt)
+    mask = jnp.broadcast_to(R.row_mask(SPEC.height, 4)[None, :, None], gt.shape[:3])
+    pair = R.predict_readings(low, dense, mask, (0.5, 0.0))
+    np.testing.assert_array_equal(np.asarray(pair[0]), np.asarray(dropped))
+    np.testing.assert_array_equal(np.asarray(pair[1]), np.asarray(kept))
+    with pytest.raises(ValueError, match="predict_readings: thresholds"):
+        R.predict_readings(low, dense, mask, (1.5,))
 
 
 def test_loss_parts_at_init_are_fills_errors():

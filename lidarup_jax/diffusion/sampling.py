@@ -34,7 +34,7 @@ import numpy as np
 
 from lidarup_jax.checks import positive_int
 from lidarup_jax.diffusion import schedule as diffusion
-from lidarup_jax.diffusion.keys import DEFAULT_KEY_SEED, as_key, per_sample_keys, sample_keys
+from lidarup_jax.diffusion.keys import DEFAULT_KEY_SEED, per_sample_keys, sample_keys
 from lidarup_jax.diffusion.masks import upsample_mask
 from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
 from lidarup_jax.diffusion.summary import filter_uncertain, summarize_samples
@@ -56,10 +56,6 @@ __all__ = [
     "summarize_samples",
     "filter_uncertain",
 ]
-
-# `_default_key` is the old private name of `keys.as_key` (`lidarup_jax.cloud` imported it)
-_default_key = as_key
-
 
 def _noise(keys, counter, shape):
     """Standard normal noise (B, *shape) with sample b drawn from fold_in(keys[b], counter)."""

@@ -40,7 +40,7 @@ from lidarup_jax.evaluation.inputs import generated_mask
 from lidarup_jax.evaluation.keys import KEY_TAGS
 from lidarup_jax.evaluation.sampled import repaint_nfe, sample_ours, sample_r2dm
 from lidarup_jax.model.config import ImageSpec
-from lidarup_jax.regression import RegressionSettings, predict_dense
+from lidarup_jax.regression import RegressionSettings, predict_readings
 
 __all__ = [
     "Batch",
@@ -198,19 +198,22 @@ def _r2dm_predict(batch: Batch, settings, params) -> dict:
     return {"r2dm": Prediction(pred, time.perf_counter() - t0)}
 
 
+_REGRESS_READINGS = (("regress", 0.5), ("regress/keep", 0.0))  # entry -> drop threshold
+
+
 def _regress_entries(settings) -> list:
     info = {"method": "regress", "group": "regression", "nfe": 1}
-    return [("regress", {**info, "drop_threshold": 0.5}), ("regress/keep", {**info, "drop_threshold": 0.0})]
+    return [(name, {**info, "drop_threshold": t}) for name, t in _REGRESS_READINGS]
 
 
 def _regress_predict(batch: Batch, settings, params) -> dict:
-    out = {}
-    for name, threshold in (("regress", 0.5), ("regress/keep", 0.0)):
-        t0 = time.perf_counter()
-        pred = predict_dense(params, batch.padded(batch.gt), batch.padded(batch.generated),
-                             RegressionSettings(ratio=settings.ratio, drop_threshold=threshold))  # fmt: skip
-        out[name] = Prediction(np.asarray(pred)[: batch.gt.shape[0]], time.perf_counter() - t0)
-    return out
+    """Both readings from one network pass (their seconds: that call's, shared)."""
+    t0 = time.perf_counter()
+    readings = predict_readings(params, batch.padded(batch.gt), batch.padded(batch.generated),
+                                [t for _, t in _REGRESS_READINGS], RegressionSettings(ratio=settings.ratio))  # fmt: skip
+    readings = [np.asarray(r)[: batch.gt.shape[0]] for r in readings]
+    seconds = time.perf_counter() - t0
+    return {name: Prediction(r, seconds) for (name, _), r in zip(_REGRESS_READINGS, readings)}
 
 
 def _interpolation(name: str, label: str) -> Method:
