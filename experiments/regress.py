@@ -59,6 +59,8 @@ from lidarup_jax.regression import (
     regression_train_step,
 )
 
+from experiments.run_checks import RunError, check_resume, dispatch
+
 ENTRY_CHOICES = ("nearest", "bilinear", "fill", "regress", "regress/keep", "ours@8")
 _TABLE = (("masked", "depth_mae_m", "masked depth MAE [m]"), ("seed", "depth_mae_m", "seed depth MAE [m]"),
           ("masked", "chamfer_mean_m", "masked Chamfer [m]"), ("masked", "voxel_tulip_f1", "masked voxel F1"),
@@ -66,8 +68,7 @@ _TABLE = (("masked", "depth_mae_m", "masked depth MAE [m]"), ("seed", "depth_mae
           ("masked", "reflectance_mae", "masked refl. MAE"), ("seed", "reflectance_mae", "seed refl. MAE"))  # fmt: skip
 
 
-class _Fail(Exception):
-    pass
+_Fail = RunError
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-loss", default="metric", choices=("metric", "log"), help="depth L1 in metres or in the normalised domain")
     p.add_argument("--validity-weight", type=float, default=0.1, help="weight of the ray-drop (validity) BCE")
     p.add_argument("--ratio", type=int, default=4, help="row upsampling factor")
+    p.add_argument("--train-scans", type=int, default=None,
+                   help="train on only this many of the train part's scans, spread over its scenes (data-amount curves)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the initialisation and batches")
     p.add_argument("--init-from", default=None,
                    help="start from these weights (a regression checkpoint or run's checkpoints/) with a fresh optimiser and schedule")  # fmt: skip
@@ -213,11 +216,12 @@ def _config(args):
     )  # fmt: skip
 
 
-def load_part(part: str, data_dir, spec, split=None):
+def load_part(part: str, data_dir, spec, split=None, count=None):
     """(images (N, H, W, 2) float32, file names) of one part of the split under ``data_dir``,
-    projected as `experiments.evaluate` projects scan files for a model of image ``spec``."""
+    projected as `experiments.evaluate` projects scan files for a model of image ``spec``;
+    ``count`` keeps only that many scans, spread over the part's scenes."""
     try:
-        files = splits.split_files(part, data_dir, entries=splits.read_split(split))
+        files = splits.split_files(part, data_dir, entries=splits.read_split(split), count=count)
     except splits.SplitError as exc:
         raise _Fail(f"{exc} (gather them with python -m experiments.gather_real)") from exc
     sensor = get_sensor("hdl64e")
@@ -229,22 +233,15 @@ def load_part(part: str, data_dir, spec, split=None):
 
 def _run_meta(args) -> dict:
     keys = ("steps", "config", "base_channels", "lr", "warmup", "ema_decay", "batch_size", "crop_width", "offsets", "no_flip",
-            "depth_loss", "validity_weight", "ratio", "seed", "init_from")  # fmt: skip
+            "depth_loss", "validity_weight", "ratio", "seed", "init_from", "train_scans")  # fmt: skip
     return {k: getattr(args, k) for k in keys}
-
-
-def _check_resume(ckpt_dir: Path, step: int, meta: dict):
-    saved = (read_meta(ckpt_dir, step).get("extra") or {}).get("run")
-    if saved is not None and saved != meta:
-        diff = {k: (saved.get(k), v) for k, v in meta.items() if saved.get(k) != v}
-        raise _Fail(f"{ckpt_dir} step {step} was trained with other settings {diff} (saved, now); use another --workdir")
 
 
 def train(args, log=print) -> dict:
     config, settings = _config(args), _settings(args, offsets=args.offsets)
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    images, names = load_part("train", args.data_dir, config.image, args.split)
+    images, names = load_part("train", args.data_dir, config.image, args.split, count=args.train_scans)
     val_images, _ = load_part("val", args.data_dir, config.image, args.split)
     log(f"train: {len(names)} scans; val: {len(val_images)} scans; {settings}")
     images = jnp.asarray(images)
@@ -261,7 +258,7 @@ def train(args, log=print) -> dict:
         restored = ckpt.restore_latest(state, log=log)
         if restored is not None:
             state, data_state, step = restored
-            _check_resume(workdir / "checkpoints", step, meta)
+            check_resume(workdir / "checkpoints", step, meta)
             cpu_before = float((data_state or {}).get("cpu_s", 0.0))
             log(f"resumed from step {step} ({cpu_before / 60:.1f} CPU min so far)")
         t_cpu = time.process_time()
@@ -345,17 +342,7 @@ def main(argv=None) -> int:
         if v < 1:
             print(f"regress: {flag} must be >= 1, got {v}", file=sys.stderr)
             return 2
-    try:
-        if args.export:
-            export(args, log=log)
-        elif args.validate:
-            validate(args, log=log)
-        else:
-            train(args, log=log)
-    except (_Fail, ValueError) as exc:
-        print(f"regress: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return dispatch("regress", args, train=train, validate=validate, export=export, log=log)
 
 
 if __name__ == "__main__":

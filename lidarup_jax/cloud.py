@@ -436,9 +436,10 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
 
 
 def regression_samples(params, sparse: np.ndarray, ratio: int) -> np.ndarray:
-    """(B, 1, H, W, 2): the one-pass regression model's prediction from (B, H/r, W, 2) sparse
-    rows (placed at rows 0, r, 2r, ...; "no return" where its validity probability is < 0.5)."""
-    return np.asarray(predict(params, sparse, ratio))[:, None]
+    """(1, B, H, W, 2): the one-pass regression model's prediction from (B, H/r, W, 2) sparse
+    rows (placed at rows 0, r, 2r, ...; "no return" where its validity probability is < 0.5),
+    laid out as one sample of the batch (`upsample_samples`' (K, B, ...) order)."""
+    return np.asarray(predict(params, sparse, ratio))[None]
 
 
 def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, steps: int = 8, samples: int = 1,

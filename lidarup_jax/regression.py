@@ -79,7 +79,8 @@ class RegressionSettings:
 
     Attributes:
       ratio: row factor r of the training thinning (kept rows r0, r0 + r, ...).
-      row_offsets: the offsets r0 drawn in training (every offset by default: 4× the data).
+      row_offsets: the offsets r0 drawn in training; None (default): every offset 0..ratio-1
+        (``ratio``× the data).
       crop_width: azimuth crop of the training batches (columns); None: full width.
       flip: mirror half of the training crops left-right.
       batch_size: training crops per step.
@@ -92,7 +93,7 @@ class RegressionSettings:
     """
 
     ratio: int = 4
-    row_offsets: tuple[int, ...] = (0, 1, 2, 3)
+    row_offsets: tuple[int, ...] | None = None
     crop_width: int | None = 256
     flip: bool = True
     batch_size: int = 8
@@ -105,9 +106,10 @@ class RegressionSettings:
     drop_threshold: float = 0.5
 
     def __post_init__(self):
-        object.__setattr__(self, "row_offsets", tuple(int(r) for r in self.row_offsets))
         if isinstance(self.ratio, bool) or int(self.ratio) != self.ratio or self.ratio < 1:
             raise ValueError(f"RegressionSettings: ratio must be a positive integer, got {self.ratio!r}")
+        offsets = range(int(self.ratio)) if self.row_offsets is None else self.row_offsets
+        object.__setattr__(self, "row_offsets", tuple(int(r) for r in offsets))
         if not self.row_offsets or any(not 0 <= r < self.ratio for r in self.row_offsets):
             raise ValueError(f"RegressionSettings: row_offsets must lie in [0, {self.ratio}), got {self.row_offsets}")
         if self.depth_loss not in DEPTH_LOSSES:

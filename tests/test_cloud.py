@@ -12,6 +12,7 @@ from lidarup_jax import cloud
 from lidarup_jax.apps import cli
 from lidarup_jax.cloud import GeometryError
 from lidarup_jax.model.config import ImageSpec
+from lidarup_jax.model.denoiser import init_params
 from lidarup_jax.data.formats import read_fields, read_points
 from lidarup_jax.geometry.projection import elevation_table_deg
 from lidarup_jax.geometry.sensors import get_sensor, sparse_sensor
@@ -178,3 +179,25 @@ def test_prepare_scan_with_given_rows_matches_elevation_rows(params):
         assert not np.array_equal(moved.sparse, a.sparse)
     with pytest.raises(ValueError, match="rows must"):
         cloud.prepare_scan(sub, geom, rows=rows[:-1])
+
+
+def test_regression_model_in_a_batch_and_at_x2():
+    """The one-pass model through `upsample_clouds`: a batch of 2 gives each scan what it gets alone
+    (it once indexed the batch as samples), and sparse x2 (HDL-32E) works (its settings once
+    carried the x4 row offsets); the untrained model's generated rows are `fill`'s."""
+    from lidarup_jax.regression import regression_config
+
+    base = micro_cli_params("micro-regress").config
+    params = init_params(regression_config(base), jax.random.key(0))
+    scans = [read_points(p) for p in KITTI[:2]]
+    geom = cloud.plan_geometry(params.config, get_sensor("hdl64e"), "thin", 4)
+    both = cloud.upsample_clouds(params, scans, geom, pad_to=3)
+    for i, scan in enumerate(scans):
+        alone = cloud.upsample_clouds(params, [scan], geom)[0]
+        np.testing.assert_array_equal(alone.generated, both[i].generated)
+        np.testing.assert_allclose(alone.points, both[i].points, rtol=1e-5, atol=1e-5)
+    assert both[0].points.shape != both[1].points.shape
+    geom2 = cloud.plan_geometry(params.config, get_sensor("hdl32e"), "auto", None)
+    assert geom2.ratio == 2
+    up = cloud.upsample_clouds(params, [read_points(NUSCENES)], geom2)[0]
+    assert up.num_generated > 0 and up.points.shape[0] == up.num_generated + read_points(NUSCENES).shape[0]

@@ -56,6 +56,12 @@ def test_untrained_model_is_fill_and_keeps_known_rows():
     np.testing.assert_allclose(np.asarray(out), np.asarray(fill), atol=1e-6)  # float rounding of the fused jit only
     np.testing.assert_array_equal(np.asarray(out[:, ::4]), np.asarray(sparse))
     np.testing.assert_array_equal(np.asarray(R.predict(params, sparse[0], 4)), np.asarray(out[0]))
+    # other ratios (HDL-32E / VLP-32C in sparse mode are x2): the default settings follow the ratio
+    assert R.RegressionSettings(ratio=2).row_offsets == (0, 1)
+    out2 = R.predict(params, gt[:, ::2], 2)
+    mask2 = jnp.broadcast_to(R.row_mask(SPEC.height, 2)[None, :, None], gt.shape[:3])
+    fill2 = column_fill(jnp.where(mask2[..., None] > 0, -1.0, gt), mask2, SPEC)
+    np.testing.assert_allclose(np.asarray(out2), np.asarray(fill2), atol=1e-6)
 
 
 def test_row_offset_and_drop_threshold():

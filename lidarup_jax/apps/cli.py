@@ -116,7 +116,18 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 
 
+def student_steps() -> int:
+    """The step count the packaged student was distilled for (its config's ``sample_steps``)."""
+    try:
+        with quiet_absl():
+            return int(read_meta(default_checkpoint_path(model="student"))["config"]["sample_steps"])
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        raise CLIError(f"--model student: {one_line(exc)}") from None
+
+
 def _cmd_upsample(args) -> int:
+    if args.steps is None:  # the packaged student samples with the step count it was distilled for
+        args.steps = student_steps() if args.model == "student" and args.checkpoint is None else 8
     if any(is_capture(p) for p in args.inputs):  # Velodyne / Ouster .pcap: decoded into revolutions
         return upsample_capture_command(args)
     positive("--steps", args.steps)
@@ -241,16 +252,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "capture (each revolution becomes OUTDIR/<capture>_<index>.ply)")
     u.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
     u.add_argument("--checkpoint", metavar="CKPT", help="lidarup-jax checkpoint directory (default: the packaged model)")
-    u.add_argument("--model", choices=("diffusion", "regression"), default="diffusion",
-                   help="packaged model used without --checkpoint: the conditional diffusion model (default) or the "
-                   "one-pass regression model (deterministic: no --steps/--samples/--seed; lower depth error on real scans)")
+    u.add_argument("--model", choices=("diffusion", "regression", "student"), default="diffusion",
+                   help="packaged model used without --checkpoint: the conditional diffusion model (default), the "
+                   "one-pass regression model (deterministic: no --steps/--samples/--seed; lower depth error on real scans) "
+                   "or the 1-step student distilled from the diffusion model (default --steps: the step count it was distilled for)")
     u.add_argument("--mode", choices=("auto", "sparse", "thin"), default="auto",
                    help="sparse: a real sensor with few beams; thin: thin a dense scan; auto (default): sparse when "
                    "the sensor has fewer beams than the model has rows, thin when as many")
     u.add_argument("--sensor", default="hdl64e", help=f"sensor preset: {sensors} (default hdl64e)")
     u.add_argument("--ratio", type=int, help="row upsampling factor r (default: sparse mode model rows / sensor beams, "
                    "thin mode the model's evaluation ratio, 4 for the paper's configs)")
-    u.add_argument("--steps", type=int, default=8, help="reverse diffusion steps (default 8)")
+    u.add_argument("--steps", type=int, default=None, help="reverse diffusion steps (default 8; --model student: the "
+                   "student's own step count)")
     u.add_argument("--format", choices=OUTPUT_FORMATS, help="output format (default: the input's; nuScenes .pcd.bin -> KITTI .bin)")
     u.add_argument("--meta", metavar="JSON", help="Ouster capture (.pcap): the sensor's metadata json (its beam angles "
                    "define the sensor); Velodyne captures need none (the model is read from the packets)")

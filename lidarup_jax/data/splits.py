@@ -179,7 +179,33 @@ def _select(part: str, entries: Optional[Sequence[SplitEntry]]) -> list[SplitEnt
     return [e for e in entries if e.part == part]
 
 
-def split_files(part: str, root, *, entries: Optional[Sequence[SplitEntry]] = None, must_exist: bool = True) -> list[Path]:
+def spread_over_scenes(entries: Sequence[SplitEntry], count: int) -> tuple[SplitEntry, ...]:
+    """The first ``count`` scans taken round-robin over the scenes of ``entries``.
+
+    Scenes are visited in order of first appearance and each scene's scans in frame order, so a
+    smaller subset holds as many scenes as it can (for curves of error against the amount of
+    real data). The result keeps the order of ``entries``.
+
+    Raises:
+      SplitError: ``count`` < 1 or more than there are entries.
+    """
+    entries = tuple(entries)
+    if not 1 <= count <= len(entries):
+        raise SplitError(f"spread_over_scenes: count must be 1..{len(entries)}, got {count}")
+    by_scene: dict[str, list[SplitEntry]] = {}
+    for e in entries:
+        by_scene.setdefault(e.scene, []).append(e)
+    queues = [sorted(group, key=lambda e: e.frame) for group in by_scene.values()]
+    chosen: set[str] = set()
+    while len(chosen) < count:
+        for queue in queues:
+            if queue and len(chosen) < count:
+                chosen.add(queue.pop(0).file)
+    return tuple(e for e in entries if e.file in chosen)
+
+
+def split_files(part: str, root, *, entries: Optional[Sequence[SplitEntry]] = None, must_exist: bool = True,
+                count: Optional[int] = None) -> list[Path]:
     """Paths of one part's scans under ``root``, in the split file's order.
 
     Args:
@@ -187,9 +213,13 @@ def split_files(part: str, root, *, entries: Optional[Sequence[SplitEntry]] = No
       root: the folder holding the scans (the shared lidar folder, or `gather`'s destination).
       entries: a split (default `read_split()`).
       must_exist: raise if a file is missing (no hash check: see `verify_file`).
+      count: only this many of the part's scans, spread over its scenes (`spread_over_scenes`).
     """
     root = Path(root)
-    paths = [root / e.file for e in _select(part, entries)]
+    selected = _select(part, entries)
+    if count is not None:
+        selected = spread_over_scenes(selected, count)
+    paths = [root / e.file for e in selected]
     missing = [str(p) for p in paths if must_exist and not p.is_file()]
     if missing:
         raise SplitError(f"split_files: {len(missing)} {part} scan(s) missing under {root}: {missing[:5]}")

@@ -125,7 +125,8 @@ def _resolve_step(path, step):
 
 
 TRAIN_SUBDIR = "checkpoints"  # where a training work directory keeps its checkpoints
-SHIPPED_MODELS = {"diffusion": ("assets", "default_model"), "regression": ("assets", "regression_model")}
+SHIPPED_MODELS = {"diffusion": ("assets", "default_model"), "regression": ("assets", "regression_model"),
+                  "student": ("assets", "student_model")}
 
 
 def locate_checkpoint(path) -> Path:
@@ -144,7 +145,9 @@ def _assets_root():
 def default_checkpoint_path(*, must_exist: bool = True, model: str = "diffusion") -> Path:
     """A model shipped with the package (an orbax checkpoint): ``model="diffusion"`` is
     ``lidarup_jax/assets/default_model`` (the conditional diffusion model), ``"regression"`` is
-    ``lidarup_jax/assets/regression_model`` (the one-pass supervised model, `lidarup_jax.regression`).
+    ``lidarup_jax/assets/regression_model`` (the one-pass supervised model, `lidarup_jax.regression`),
+    ``"student"`` is ``lidarup_jax/assets/student_model`` (the diffusion model distilled to few steps,
+    `lidarup_jax.diffusion.distill`; its ``config.sample_steps`` is the step count it was made for).
 
     Raises:
       FileNotFoundError: (with ``must_exist``) when the package was installed without it.

@@ -389,3 +389,19 @@ def test_packaged_regression_model_upsamples_a_real_scan_in_one_pass(tmp_path, c
     rc, _, err = run(capsys, "upsample", KITTI[0], "-o", tmp_path / "o2", "--model", "regression", "--samples", "2")
     assert rc == 2
     assert_one_line_error(err, "--samples", "deterministic")
+
+
+def test_packaged_student_runs_with_its_own_step_count(tmp_path, capsys):
+    """`--model student` without --steps samples the step count the student was distilled for
+    (its checkpoint says so) and keeps the real rows' points bit for bit."""
+    from lidarup_jax.model.checkpoint import default_checkpoint_path, read_meta
+
+    out = tmp_path / "out"
+    rc, stdout, err = run(capsys, "upsample", KITTI[0], "-o", out, "--model", "student", "--mode", "thin", "--report")
+    assert rc == 0, err
+    steps = read_meta(default_checkpoint_path(model="student"))["config"]["sample_steps"]
+    assert f"{steps} step" in stdout and "depth MAE" in stdout
+    pts_in, pts_out = read_points(KITTI[0]), read_points(out / KITTI[0].name)
+    rows_in, _, keep_in = pixel_indices(pts_in, get_sensor("hdl64e"))
+    kept = pts_in[keep_in & (rows_in % 4 == 0)]
+    np.testing.assert_array_equal(pts_out[: len(kept)], kept)

@@ -72,6 +72,23 @@ def test_ambiguous_bin_asks_for_columns(tmp_path):
         F.read_points(path)
 
 
+def test_a_packed_non_float_bin_is_refused_not_read_as_garbage(tmp_path):
+    # NCLT-like records (uint16 x, y, z + uint8 intensity, label), 8 bytes each: 34 of them = 272 bytes,
+    # a multiple of 16 but not of 20, so only the content tells it is not KITTI float32
+    rng = np.random.default_rng(0)
+    packed = np.zeros(34, dtype=[("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")])
+    for f in ("x", "y", "z"):
+        packed[f] = rng.integers(20000, 45000, 34)
+    packed["i"], packed["l"] = rng.integers(0, 255, 34), rng.integers(0, 40, 34)
+    path = tmp_path / "nclt.bin"
+    packed.tofile(path)
+    with pytest.raises(PointCloudFormatError, match=r"nclt.bin.*not a KITTI float32 .* lie 0.1–1000 m"):
+        F.read_points(path)
+    ok = cloud(34)  # the same size as a real KITTI scan reads as before
+    ok.astype("<f4").tofile(path)
+    np.testing.assert_array_equal(F.read_points(path), ok)
+
+
 def test_read_real_ouster_npz():
     with np.load(OUSTER) as z:
         valid = z["range_mm"] > 0

@@ -62,6 +62,21 @@ def test_split_files_lists_a_part_in_file_order(tmp_path):
         splits.split_files("dev", tmp_path, entries=entries)
 
 
+def test_a_subset_spreads_over_the_scenes(tmp_path):
+    specs = [("a/s0.bin", "train", "drive_a", 1), ("a/s1.bin", "train", "drive_a", 1), ("a/s2.bin", "train", "drive_a", 1),
+             ("b/s3.bin", "train", "drive_b", 1), ("c/s4.bin", "train", "drive_c", 1), ("b/s5.bin", "train", "drive_b", 1)]  # fmt: skip
+    entries = splits.parse_split(_fake_scans(tmp_path, specs))
+    names = lambda n: [p.name for p in splits.split_files("train", tmp_path, entries=entries, count=n)]  # noqa: E731
+    assert names(3) == ["s0.bin", "s3.bin", "s4.bin"]  # one per scene first, in file order
+    assert names(5) == ["s0.bin", "s1.bin", "s3.bin", "s4.bin", "s5.bin"]
+    assert names(6) == [f"s{i}.bin" for i in range(6)]
+    packaged = [e for e in splits.read_split() if e.part == "train"]
+    assert len({e.scene for e in splits.spread_over_scenes(packaged, 4)}) == len({e.scene for e in packaged})
+    for bad in (0, 7):
+        with pytest.raises(splits.SplitError, match="spread_over_scenes: count must be 1..6"):
+            splits.split_files("train", tmp_path, entries=entries, count=bad)
+
+
 def test_a_scene_in_two_parts_is_refused(tmp_path):
     text = _fake_scans(tmp_path, SPECS[:2] + [("b/s2.bin", "val", "drive_a", 2)])
     with pytest.raises(splits.SplitError, match="drive_a in train, val"):

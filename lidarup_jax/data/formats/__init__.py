@@ -19,7 +19,9 @@ Formats (chosen by extension, or by ``fmt=``):
      reflectance in [0, 1] and the nuScenes reading does not look like rings; if both readings
      are plausible KITTI wins; if neither, an error asks for ``columns=``.
 
-  A size that is a multiple of neither record (a truncated file) is an error.
+  A size that is a multiple of neither record (a truncated file) is an error, and so is a file
+  read as KITTI by rules 3–4 whose points are mostly not finite or not 0.1–1000 m from the
+  sensor (another packed format read as float32, e.g. NCLT's uint16 records).
 * ``.pcd`` (PCL): ``DATA ascii`` or ``binary`` (``binary_compressed`` is refused with a clear
   error); any fields, any of the PCL types and counts (a field with COUNT k becomes extra fields
   ``name_0 .. name_{k-1}``; PCL's ``_`` padding fields are skipped); VIEWPOINT is ignored.

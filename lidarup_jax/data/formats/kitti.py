@@ -31,6 +31,14 @@ def _looks_like_kitti(arr4: np.ndarray) -> bool:
         return bool(np.all((refl >= 0) & (refl <= 1)))
 
 
+def _plausible_share(arr4: np.ndarray) -> float:
+    """Share of the points whose x, y, z are finite and 0.1–1000 m from the sensor."""
+    xyz = arr4[:, :3].astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        r = np.sqrt(np.sum(xyz * xyz, axis=1))
+        return float(np.mean((r >= 0.1) & (r <= 1000.0))) if len(r) else 0.0
+
+
 def _bin_columns(path: PathLike, flat: np.ndarray, nbytes: int) -> int:
     by16, by20 = nbytes % 16 == 0, nbytes % 20 == 0
     if not by16 and not by20:
@@ -50,6 +58,14 @@ def _bin_columns(path: PathLike, flat: np.ndarray, nbytes: int) -> int:
         )
     kitti = _looks_like_kitti(flat.reshape(-1, 4))
     if kitti or not by20:
+        share = _plausible_share(flat.reshape(-1, 4))
+        if share < 0.5:  # e.g. NCLT's packed uint16 velodyne_sync records, read as float32
+            raise PointCloudFormatError(
+                path,
+                f"not a KITTI float32 (N, 4) scan: only {100 * share:.1f} % of the points lie 0.1–1000 m "
+                "from the sensor (another packed format, e.g. NCLT's uint16 records? convert it to x, y, z, "
+                "reflectance float32, or pass columns=4 to read it as it is)",
+            )
         return 4
     if rings:
         return 5
