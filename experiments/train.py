@@ -66,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"),
                    help="network compute dtype (model.compute_dtype; weights, optimiser state and loss stay "
                    "float32); default: the config's")  # fmt: skip
-    p.add_argument("--synthetic-scans", type=int, default=1024, help="size of the synthetic training pool (cached in memory)")
+    p.add_argument("--synthetic-scans", type=int, default=256,
+                   help="size of the synthetic training pool (generated on first use, then cached in memory)")
     p.add_argument("--mix-synthetic", type=int, default=0, metavar="N",
                    help="with --data-dir: add N built-in synthetic scans to the training pool")  # fmt: skip
     p.add_argument("--repeat-real", type=int, default=1, metavar="R",

@@ -429,7 +429,7 @@ def _tiny() -> Config:
             batch_size=8,
             learning_rate=1e-3,
             warmup_steps=50,
-            total_steps=300,  # the README main job: a few CPU minutes; the shipped recipe passes --steps 4500
+            total_steps=200,  # the README main job: a few CPU minutes; the shipped recipe passes --steps 4500
             ema_decay=0.99,
             ema_every=1,
             ema_start=50,
