@@ -40,7 +40,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lidarup_jax import evaluation
 from lidarup_jax.data import sources
 from lidarup_jax.diffusion import distill, sampling
 from lidarup_jax.evaluation import scan_keys
@@ -57,7 +56,7 @@ from lidarup_jax.model.checkpoint import (
 from lidarup_jax.model.params import ModelParams
 from lidarup_jax.regression import RegressionSettings, draw_batch
 
-from experiments.regress import load_part, table_markdown
+from experiments.regress import load_part, score_offsets, table_markdown
 from experiments.run_checks import RunError, check_resume, dispatch
 
 BATCH_STREAM = 0xBA7C  # fold_in of the state's key that draws the data batch (the step splits the key itself)
@@ -82,31 +81,13 @@ def score_models(models: dict, images, *, ratio: int = 4, offsets=(0,), point_me
     """
     first = next(iter(models.values()))[0]
     spec = first.config.image
-    sensor = get_sensor("hdl64e")
-    geometry = sensor if sensor.image_spec == spec else spec
-    settings = evaluation.EvalSettings(methods=("fill",), point_metrics=point_metrics)
-    images = np.asarray(images, np.float32)
-    per_offset = {}
-    for r0 in offsets:
-        states = {name: evaluation.entry_init() for name in models}
-        gen_rows = (np.arange(images.shape[1]) - r0) % ratio != 0
-        for start in range(0, len(images), batch_size):
-            gt = images[start:start + batch_size]
-            mask = np.broadcast_to(gen_rows[None, :, None], gt.shape[:3]).astype(np.float32)
-            keys = scan_keys(seed, "ours", list(range(start, start + len(gt))))[:, 0]
-            for name, (params, steps) in models.items():
-                pred = sampling.inpaint(params, gt, mask, steps=steps, key=keys)
-                states[name] = evaluation.entry_update(states[name], np.asarray(pred), gt, mask > 0.5, spec,
-                                                       geometry=geometry, settings=settings)  # fmt: skip
-        per_offset[r0] = {name: evaluation.entry_result(s) for name, s in states.items()}
-    out = {}
-    for name in models:
-        mean = {}
-        for protocol in ("masked", "seed"):
-            keys = [k for k, v in per_offset[offsets[0]][name][protocol].items() if isinstance(v, float)]
-            mean[protocol] = {k: float(np.mean([per_offset[r][name][protocol][k] for r in offsets])) for k in keys}
-        out[name] = {**mean, "per_offset": {str(r): {p: per_offset[r][name][p] for p in ("masked", "seed")} for r in offsets}}
-    return out
+
+    def predict(gt, mask, r0, scan_indices):
+        keys = scan_keys(seed, "ours", list(scan_indices))[:, 0]
+        return {name: sampling.inpaint(params, gt, mask, steps=steps, key=keys) for name, (params, steps) in models.items()}
+
+    return score_offsets(predict, list(models), images, spec, ratio=ratio, offsets=offsets, point_metrics=point_metrics,
+                         batch_size=batch_size)  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------

@@ -98,7 +98,6 @@ def _predictions(entries, params, gt, mask, offset, *, spec, ratio, drop_thresho
         elif name.startswith("regress"):
             continue  # above
         else:  # ours@8: the shipped diffusion model, keys as experiments.evaluate draws them
-
             keys = scan_keys(0, "ours", list(scan_indices))[:, 0]
             preds[name] = sampling.inpaint(shipped, gt, mask, steps=8, key=keys)
     return preds
@@ -116,25 +115,41 @@ def score_part(params, images, names, *, ratio=4, offsets=(0,), entries=ENTRY_CH
         shipped = restore_params(default_checkpoint_path())
     model = params if params is not None else shipped
     spec = model.config.image if model is not None else load_config("tiny").image
+
+    def predict(gt, mask, r0, scan_indices):
+        return _predictions(entries, params, gt, mask, r0, spec=spec, ratio=ratio, drop_threshold=drop_threshold,
+                            scan_indices=scan_indices, shipped=shipped)  # fmt: skip
+
+    return score_offsets(predict, entries, images, spec, ratio=ratio, offsets=offsets, point_metrics=point_metrics,
+                         batch_size=batch_size)  # fmt: skip
+
+
+def score_offsets(predict, names, images, spec, *, ratio=4, offsets=(0,), point_metrics=True, batch_size=2) -> dict:
+    """The shared scoring loop: thin dense ``images`` (N, H, W, 2) at each row offset r0, let
+    ``predict(gt, mask, r0, scan_indices)`` return ``{name: (B, H, W, 2) prediction}`` per batch,
+    and accumulate `lidarup_jax.evaluation.entry_update` per name.
+
+    Returns ``{name: {"masked": {...}, "seed": {...}, "per_offset": {r0: {"masked", "seed"}}}}``
+    (the top level is the mean over the offsets).
+    """
     sensor = get_sensor("hdl64e")
     geometry = sensor if sensor.image_spec == spec else spec
     settings = evaluation.EvalSettings(methods=("fill",), point_metrics=point_metrics)
     images = np.asarray(images, np.float32)
     per_offset = {}
     for r0 in offsets:
-        states = {e: evaluation.entry_init() for e in entries}
+        states = {e: evaluation.entry_init() for e in names}
         gen_rows = (np.arange(images.shape[1]) - r0) % ratio != 0
         for start in range(0, len(images), batch_size):
             gt = images[start:start + batch_size]
             mask = np.broadcast_to(gen_rows[None, :, None], gt.shape[:3]).astype(np.float32)
-            preds = _predictions(entries, params, gt, mask, r0, spec=spec, ratio=ratio, drop_threshold=drop_threshold,
-                                 scan_indices=range(start, start + len(gt)), shipped=shipped)  # fmt: skip
-            for e in entries:
+            preds = predict(gt, mask, r0, range(start, start + len(gt)))
+            for e in names:
                 states[e] = evaluation.entry_update(states[e], np.asarray(preds[e]), gt, mask > 0.5, spec,
                                                     geometry=geometry, settings=settings)  # fmt: skip
         per_offset[r0] = {e: evaluation.entry_result(s) for e, s in states.items()}
     out = {}
-    for e in entries:
+    for e in names:
         mean = {}
         for protocol in ("masked", "seed"):
             keys = [k for k, v in per_offset[offsets[0]][e][protocol].items() if isinstance(v, float)]
