@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=100, help="steps between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="seed of training and sampling")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-sample-panels", dest="sample_panels", action="store_false",
+                   help="do not draw a sample panel at each checkpoint (each costs a sampling run and ~2 s of matplotlib)")
     return p
 
 
@@ -97,7 +99,7 @@ def _train(args, start_config, init_from: str, scans, held_out, repeat: int) -> 
     pool, extra = training_pool(scans, repeat_real=repeat, mix_synthetic=args.mix_synthetic, seed=args.seed)
     description = f"{len(scans)} .bin scans under {Path(args.data_dir)} ({len(held_out)} held out: {held_out_names(held_out.files)}){extra}"
     return fit_or_exit(config, pool, args.out, seed=args.seed, init_from=init_from, held_out=held_out,
-                       description=description, options=FitOptions(eval_scans=0, progress=not args.quiet))  # fmt: skip
+                       description=description, options=FitOptions(eval_scans=0, progress=not args.quiet, sample_panels=args.sample_panels))  # fmt: skip
 
 
 def run(args) -> dict:

@@ -38,9 +38,10 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from experiments.other_sensors_report import case_figure, format_number, write_markdown
+from experiments.row_statistics import fill_image, image_parts, row_statistics, summarize_rows
 from lidarup_jax.apps import common
 from lidarup_jax.cloud import (
     GeometryError,
@@ -51,25 +52,18 @@ from lidarup_jax.cloud import (
     upsample_clouds,
 )
 from lidarup_jax.data.formats import read_fields, read_points
-from lidarup_jax.diffusion.prior import column_fill
-from lidarup_jax.evaluation import viz
 from lidarup_jax.evaluation.baselines import interpolate_rows
 from lidarup_jax.evaluation.metrics import image_errors
-from lidarup_jax.geometry.projection import denormalize, normalize, row_is_kept, scan_to_image
+from lidarup_jax.geometry.projection import normalize, row_is_kept, scan_to_image
 from lidarup_jax.geometry.sensors import get_sensor, sensor_from_ouster_metadata, sparse_sensor
-from lidarup_jax.io.fileio import atomic_write
 
 __all__ = [
     "Case",
     "CASES",
     "MODELS",
-    "row_statistics",
-    "step_statistics",
-    "summarize_rows",
     "upsample_like_cli",
     "run_sparse_case",
     "run_thinned_case",
-    "empty_rows",
     "main",
 ]
 
@@ -77,7 +71,6 @@ MODELS = ("diffusion", "regression")
 STEPS = 8
 SEED = 0
 BATCH = 4  # lidarup upsample's default --batch-size
-BRACKET_TOL = 0.05  # a generated depth more than 5 % outside its two real neighbours is "outside"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,129 +112,6 @@ def load_model(name: str):
 
 
 # --------------------------------------------------------------------------------------------
-# Per-row statistics of a dense image
-# --------------------------------------------------------------------------------------------
-
-
-def _row_sets(height: int, ratio: int):
-    """Boolean (H,) masks: real rows (0, r, 2r, ...), interior generated rows (a real row above and
-    below) and extrapolated rows (after the last real row)."""
-    real = np.asarray(row_is_kept(height, ratio))
-    last_real = (height - 1) // ratio * ratio
-    rows = np.arange(height)
-    return real, ~real & (rows < last_real), ~real & (rows > last_real)
-
-
-def row_statistics(depth_m, reflectance, valid) -> dict:
-    """Per-row statistics of an (H, W) range image.
-
-    Args:
-      depth_m: (H, W) depth [m]; reflectance: (H, W) in [0, 1]; valid: (H, W) bool (a return).
-    Returns:
-      dict of (H,) float64 arrays: ``return_fraction`` (valid pixels / W), ``median_depth_m``,
-      ``p90_depth_m`` and ``mean_reflectance`` over the row's valid pixels (NaN for a row
-      without a return).
-    """
-    depth = np.asarray(depth_m, np.float64)
-    refl = np.asarray(reflectance, np.float64)
-    valid = np.asarray(valid, bool)
-    if depth.ndim != 2 or depth.shape != refl.shape or depth.shape != valid.shape:
-        raise ValueError(f"row_statistics: need (H, W) depth, reflectance and valid, got {depth.shape}, {refl.shape}, {valid.shape}")
-    h = depth.shape[0]
-    out = {k: np.full(h, np.nan) for k in ("median_depth_m", "p90_depth_m", "mean_reflectance")}
-    out["return_fraction"] = valid.mean(axis=1)
-    for i in range(h):
-        d = depth[i, valid[i]]
-        if d.size:
-            out["median_depth_m"][i] = np.median(d)
-            out["p90_depth_m"][i] = np.percentile(d, 90.0)
-            out["mean_reflectance"][i] = refl[i, valid[i]].mean()
-    return out
-
-
-def step_statistics(depth_m, valid, ratio: int, tol: float = BRACKET_TOL) -> dict:
-    """Depth steps between generated rows and the real rows around them (a plausibility check).
-
-    Real rows are 0, r, 2r, ...; an interior generated row g lies between the real rows
-    a = r floor(g / r) and b = a + r. Over the columns where the rows involved have a return:
-
-    * ``gen_step_m``: median |d_g - d_a| and |d_g - d_b| (both neighbours pooled);
-    * ``real_step_m``: median |d_b - d_a| over the pairs of adjacent real rows;
-    * ``step_ratio``: gen_step_m / real_step_m (a generated row on a smooth surface halfway
-      between its real rows gives about 1/2 at r = 2; a row as noisy as a new beam gives ~1);
-    * ``outside_fraction``: fraction of generated pixels (g, a, b all returning) whose depth
-      lies outside [min(d_a, d_b) (1 - tol), max(d_a, d_b) (1 + tol)]: off the surface the two
-      real beams span (linear interpolation gives 0);
-    * ``pixels``: the number of generated pixels with both neighbours returning.
-
-    Args:
-      depth_m: (H, W) depth [m]; valid: (H, W) bool; ratio: r >= 2; tol: relative bracket slack.
-    """
-    depth = np.asarray(depth_m, np.float64)
-    valid = np.asarray(valid, bool)
-    r = int(ratio)
-    if depth.ndim != 2 or depth.shape != valid.shape:
-        raise ValueError(f"step_statistics: need (H, W) depth and valid, got {depth.shape}, {valid.shape}")
-    if r < 2:
-        raise ValueError(f"step_statistics: ratio must be >= 2 (there are no generated rows at {ratio})")
-    _, interior, _ = _row_sets(depth.shape[0], r)
-    gen_steps, inside, real_steps = [], [], []
-    for a in range(0, depth.shape[0] - r, r):
-        b = a + r
-        both = valid[a] & valid[b]
-        real_steps.append(np.abs(depth[b] - depth[a])[both])
-        lo = np.minimum(depth[a], depth[b]) * (1.0 - tol)
-        hi = np.maximum(depth[a], depth[b]) * (1.0 + tol)
-        for g in range(a + 1, b):
-            if not interior[g]:
-                continue
-            for n in (a, b):
-                m = valid[g] & valid[n]
-                gen_steps.append(np.abs(depth[g] - depth[n])[m])
-            m = valid[g] & both
-            inside.append(((depth[g] >= lo) & (depth[g] <= hi))[m])
-    gen = np.concatenate(gen_steps) if gen_steps else np.zeros(0)
-    real = np.concatenate(real_steps) if real_steps else np.zeros(0)
-    ins = np.concatenate(inside) if inside else np.zeros(0, bool)
-    gen_med = float(np.median(gen)) if gen.size else math.nan
-    real_med = float(np.median(real)) if real.size else math.nan
-    return {
-        "gen_step_m": gen_med,
-        "real_step_m": real_med,
-        "step_ratio": gen_med / real_med if real_med > 0 else math.nan,
-        "outside_fraction": float(1.0 - ins.mean()) if ins.size else math.nan,
-        "pixels": int(ins.size),
-    }
-
-
-def _pooled(depth, refl, valid, rows) -> dict:
-    """Return fraction, median / p90 depth and mean reflectance pooled over the rows ``rows``."""
-    v = valid[rows]
-    d, f = depth[rows][v], refl[rows][v]
-    return {
-        "return_fraction": float(v.mean()) if v.size else math.nan,
-        "median_depth_m": float(np.median(d)) if d.size else math.nan,
-        "p90_depth_m": float(np.percentile(d, 90.0)) if d.size else math.nan,
-        "mean_reflectance": float(f.mean()) if f.size else math.nan,
-    }
-
-
-def summarize_rows(depth_m, reflectance, valid, ratio: int) -> dict:
-    """Scan-level summary: pooled statistics of the real rows, the interior generated rows and the
-    extrapolated rows (`_pooled`), and the `step_statistics` of the generated rows."""
-    depth = np.asarray(depth_m, np.float64)
-    refl = np.asarray(reflectance, np.float64)
-    valid = np.asarray(valid, bool)
-    real, interior, extra = _row_sets(depth.shape[0], ratio)
-    return {
-        "real": _pooled(depth, refl, valid, real),
-        "generated": _pooled(depth, refl, valid, interior),
-        "extrapolated": _pooled(depth, refl, valid, extra),
-        "steps": step_statistics(depth, valid, ratio),
-    }
-
-
-# --------------------------------------------------------------------------------------------
 # Upsampling, as the command does it
 # --------------------------------------------------------------------------------------------
 
@@ -269,26 +139,9 @@ def upsample_like_cli(params, clouds: Sequence[np.ndarray], geom, *, steps: int 
     return out, time.perf_counter() - t0, error
 
 
-_column_fill = jax.jit(column_fill, static_argnames=("spec",))  # one compilation instead of op-by-op dispatch
-
-
-def _fill_image(sparse: np.ndarray, ratio: int, spec) -> np.ndarray:
-    """(H, W, 2) ``fill`` (validity-aware linear interpolation) of (H/r, W, 2) sparse rows."""
-    h = sparse.shape[0] * ratio
-    dense = np.full((1, h, sparse.shape[1], 2), -1.0, np.float32)
-    dense[0, ::ratio] = sparse
-    mask = np.broadcast_to(~np.asarray(row_is_kept(h, ratio))[None, :, None], dense.shape[:3]).astype(np.float32)
-    return np.asarray(_column_fill(jnp.asarray(dense), jnp.asarray(mask), spec=spec))[0]
-
-
-def _image_parts(img, spec):
-    depth, refl, valid = (np.asarray(a) for a in denormalize(np.asarray(img), spec))
-    return np.where(valid, depth, 0.0), np.where(valid, refl, 0.0), valid
-
-
 def _method_images(cloud: UpsampledCloud, geom) -> dict:
     """{"fill": (depth, refl, valid)} of the cloud's own known rows (the reference)."""
-    return {"fill": _image_parts(_fill_image(cloud.prepared.sparse, geom.ratio, geom.dense.image_spec), geom.dense.image_spec)}
+    return {"fill": image_parts(fill_image(cloud.prepared.sparse, geom.ratio, geom.dense.image_spec), geom.dense.image_spec)}
 
 
 def _scan_result(path: str, points: np.ndarray, clouds: dict, geom) -> dict:
@@ -379,7 +232,7 @@ def cli_check(path: Path, sensor: str, clouds: dict, *, steps: int = STEPS) -> d
                 same = pts.shape == cloud.points.shape
                 diff = float(np.max(np.abs(pts[:, :3] - cloud.points[:, :3]))) if same else math.nan
                 out[model] = (f"exit {rc}, {pts.shape[0]:,} points written (this study: {cloud.points.shape[0]:,}), "
-                              f"largest coordinate difference {_f(diff, '{:.2g}')} m")
+                              f"largest coordinate difference {format_number(diff, '{:.2g}')} m")
             else:
                 out[model] = f"exit {rc}, nothing written: {lines[-1] if lines else 'no message'}"
     return out
@@ -408,8 +261,8 @@ def _masked_mae(pred_img, truth_img, ratio: int, spec) -> dict:
     without a prediction; ``invented`` = fraction of the predicted returns where the truth has none."""
     mask = np.broadcast_to(~np.asarray(row_is_kept(spec.height, ratio))[:, None], truth_img.shape[:2])
     m = image_errors(np.asarray(pred_img)[None], np.asarray(truth_img)[None], mask[None], spec, protocol="masked")
-    pd, _, pv = _image_parts(pred_img, spec)
-    td, _, tv = _image_parts(truth_img, spec)
+    pd, _, pv = image_parts(pred_img, spec)
+    td, _, tv = image_parts(truth_img, spec)
     both = mask & pv & tv
     return {
         "masked": float(m["masked/depth_mae_m"]),
@@ -453,12 +306,12 @@ def run_thinned_case(case: Case, shared: Path, models: dict, *, steps: int = STE
     spec = geom.dense.image_spec
     result = _scan_result(str(files[0].relative_to(shared)), pts[kept], {m: c[0] for m, c in per_model.items()}, geom)
     sparse_img = next(iter(per_model.values()))[0].prepared.sparse
-    mae = {"fill": _masked_mae(_fill_image(sparse_img, r, spec), truth, r, spec),
+    mae = {"fill": _masked_mae(fill_image(sparse_img, r, spec), truth, r, spec),
            "bilinear": _masked_mae(np.asarray(interpolate_rows(sparse_img[None], r, "bilinear"))[0], truth, r, spec)}
     for name, c in per_model.items():
         pred = normalize(np.where(c[0].valid, c[0].depth_m, 0.0), np.where(c[0].valid, c[0].reflectance, 0.0), spec)
         mae[name] = _masked_mae(np.asarray(pred), truth, r, spec)
-    t_depth, t_refl, t_valid = _image_parts(truth, spec)
+    t_depth, t_refl, t_valid = image_parts(truth, spec)
     result["summary"]["truth"] = summarize_rows(t_depth, t_refl, t_valid, r)
     result["rows"]["truth"] = row_statistics(t_depth, t_refl, t_valid)
     return {
@@ -536,284 +389,6 @@ def probe_skipped(shared: Path, models: dict) -> list[tuple[str, str]]:
 
 
 # --------------------------------------------------------------------------------------------
-# Figures
-# --------------------------------------------------------------------------------------------
-
-
-def _side_view(ax, kept, gen, title, half_width_deg=12.0, xmax=40.0):
-    """Side view (forward distance vs height) of a narrow sector straight ahead: real points grey,
-    generated ones orange; heights limited to the real points' range (+-2 m)."""
-    z = kept[:, 2]
-    ax.set_ylim(float(np.percentile(z, 0.5)) - 2.0, float(np.percentile(z, 99.5)) + 2.0)
-    for pts, colour, label in ((kept, "0.85", "real"), (gen, "tab:orange", "generated")):
-        az = np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))
-        m = (np.abs(az) < half_width_deg) & (pts[:, 0] > 0) & (pts[:, 0] < xmax)
-        ax.scatter(pts[m, 0], pts[m, 2], s=0.6, c=colour, marker=".", linewidths=0, label=label, rasterized=True)
-    ax.set_facecolor("0.08")
-    ax.set_xlim(0, xmax)
-    ax.set_title(title, fontsize=8)
-    ax.set_xlabel("x [m] (forward, |azimuth| < 12°)", fontsize=7)
-    ax.set_ylabel("z [m]", fontsize=7)
-    ax.tick_params(labelsize=6)
-
-
-def _row_plot(ax_frac, ax_depth, result, elev):
-    """Return fraction and median depth per dense row, real rows vs each method's generated rows."""
-    rows = result["rows"]
-    real = next(iter(rows.values()))
-    styles = {"fill": ("tab:blue", "x"), "diffusion": ("tab:orange", "+"), "regression": ("tab:green", "1"), "truth": ("tab:red", "o")}
-    kept = np.zeros(len(elev), bool)
-    kept[:: result["ratio"]] = True
-    for ax, key, label in ((ax_frac, "return_fraction", "return fraction"), (ax_depth, "median_depth_m", "median depth [m]")):
-        ax.plot(elev[kept], real[key][kept], "k.-", ms=4, lw=0.8, label="real rows")
-        for name, st in rows.items():
-            c, m = styles.get(name, ("tab:gray", "."))
-            ax.plot(elev[~kept], st[key][~kept], ls="none", marker=m, ms=4, color=c,
-                    mfc="none" if m == "o" else None, label=f"{name}: generated rows" if name != "truth" else "truth rows")
-        ax.set_xlabel("elevation [°]", fontsize=7)
-        ax.set_ylabel(label, fontsize=7)
-        ax.tick_params(labelsize=6)
-        ax.invert_xaxis()
-    ax_frac.legend(fontsize=6, loc="best")
-
-
-def _zoom(ax, img_parts, ratio, title, cols, norm, cmap):
-    depth, _, valid = img_parts
-    d = np.ma.masked_array(depth[:, cols], ~valid[:, cols])
-    ax.imshow(d, cmap=cmap, norm=norm, aspect="auto", interpolation="nearest")
-    gen = ~np.asarray(row_is_kept(depth.shape[0], ratio))
-    ax.scatter(np.full(np.count_nonzero(gen), -2.0), np.flatnonzero(gen), s=3, c="tab:orange", marker="s", clip_on=False)
-    ax.set_title(title, fontsize=8)
-    ax.set_xticks([])
-    ax.tick_params(labelsize=6)
-    ax.set_ylabel("row (orange: generated)", fontsize=6)
-
-
-def case_figure(res: dict, path: Path, *, dpi: int = 56) -> Path:
-    """One PNG: input / upsampled range images, a zoom straight ahead, bird's-eye views of the
-    original and generated points, side views and the per-row plots (palette PNG, small)."""
-    mpl = viz._mpl()
-    geom = res["geom"]
-    spec = geom.dense.image_spec
-    clouds = res["clouds"]
-    scan = res["scans"][0]
-    scan["ratio"] = geom.ratio
-    images = {f"input ({geom.input.name}, {geom.input.image_spec.height} beams)": next(iter(clouds.values())).prepared.sparse}
-    specs = {next(iter(images)): geom.input}
-    for name, c in clouds.items():
-        label = f"{name}" + (f" ({res['steps']} steps)" if name == "diffusion" else " (one pass)")
-        images[label] = normalize(np.where(c.valid, c.depth_m, 0.0), np.where(c.valid, c.reflectance, 0.0), spec)
-        specs[label] = geom.dense
-    n_img = len(images)
-    fig = mpl.Figure(figsize=(14.0, 2.05 * 2 * n_img + 3.0 + 4.2 + 3.2), layout="constrained")
-    top, zoom, bev, bottom = fig.subfigures(4, 1, height_ratios=[2.05 * 2 * n_img, 3.0, 4.2, 3.2])
-    viz.range_image_panel(images, specs, fig=top, title=f"{res['case'].title}: {scan['path']}")
-    # zoom: 40° straight ahead, every row
-    w = spec.width
-    cols = np.arange(int(w * (0.5 - 20.0 / 360.0)), int(w * (0.5 + 20.0 / 360.0)))
-    norm = mpl.colors.LogNorm(vmin=max(spec.min_depth, 0.5), vmax=spec.max_depth)
-    cmap = mpl.colormaps[viz.DEPTH_CMAP].with_extremes(bad=viz.INVALID_COLOR)
-    parts = {"fill": _image_parts(_fill_image(next(iter(clouds.values())).prepared.sparse, geom.ratio, spec), spec)}
-    parts.update({name: (c.depth_m, c.reflectance, c.valid) for name, c in clouds.items()})
-    if "truth_image" in res:
-        parts["truth"] = res["truth_image"]
-    axes = zoom.subplots(1, len(parts))
-    for ax, (name, p) in zip(np.atleast_1d(axes), parts.items()):
-        _zoom(ax, p, geom.ratio, f"{name}: depth, azimuth ±20° (all {spec.height} rows)", cols, norm, cmap)
-    kept = next(iter(clouds.values())).points[~next(iter(clouds.values())).generated]
-    pts = {"original": kept}
-    for name, c in clouds.items():
-        pts[f"{name}: generated only"] = c.points[c.generated]
-    viz.bev_panel(pts, extent=30.0, point_size=0.5, fig=bev)
-    axes = bottom.subplots(1, len(clouds) + 2)
-    for ax, (name, c) in zip(axes, clouds.items()):
-        _side_view(ax, kept, c.points[c.generated], f"side view: real + {name} generated")
-    elev = np.asarray(spec.beam_elevations_deg)
-    _row_plot(axes[-2], axes[-1], scan, elev)
-    rgb = viz.figure_to_array(fig, dpi=dpi)
-    return _save_palette_png(rgb, path)
-
-
-def _save_palette_png(rgb: np.ndarray, path: Path, colours: int = 64) -> Path:
-    """Write (H, W, 3) uint8 as an adaptive-palette PNG (a fraction of the RGB size), atomically."""
-    from PIL import Image
-
-    img = Image.fromarray(rgb).quantize(colors=colours, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
-    buf = io.BytesIO()
-    img.save(buf, format="PNG", optimize=True)
-    atomic_write(path, lambda f: f.write(buf.getvalue()))
-    return path
-
-
-# --------------------------------------------------------------------------------------------
-# Markdown
-# --------------------------------------------------------------------------------------------
-
-
-def _f(v, fmt="{:.2f}") -> str:
-    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
-
-
-def _summary_table(scan: dict) -> list[str]:
-    lines = ["| rows | return fraction | median depth [m] | p90 depth [m] | mean refl. | step to real neighbours [m] | real-real step [m] | step ratio | outside bracket |",
-             "|---|--:|--:|--:|--:|--:|--:|--:|--:|"]  # fmt: skip
-    s = scan["summary"]
-    first = next(iter(s.values()))
-    real = first["real"]
-    lines.append(f"| real rows | {_f(real['return_fraction'], '{:.3f}')} | {_f(real['median_depth_m'])} | {_f(real['p90_depth_m'])} | "
-                 f"{_f(real['mean_reflectance'], '{:.3f}')} | | {_f(first['steps']['real_step_m'], '{:.3f}')} | | |")
-    for name, sm in s.items():
-        g, st = sm["generated"], sm["steps"]
-        label = "truth (thinned-out beams)" if name == "truth" else f"{name}: generated rows"
-        lines.append(f"| {label} | {_f(g['return_fraction'], '{:.3f}')} | {_f(g['median_depth_m'])} | {_f(g['p90_depth_m'])} | "
-                     f"{_f(g['mean_reflectance'], '{:.3f}')} | {_f(st['gen_step_m'], '{:.3f}')} | | {_f(st['step_ratio'])} | "
-                     f"{_f(100 * st['outside_fraction'], '{:.1f} %')} |")
-    for name, sm in s.items():
-        e = sm["extrapolated"]
-        if math.isfinite(e["return_fraction"]) and name != "truth":
-            lines.append(f"| {name}: extrapolated row(s) below the lowest beam | {_f(e['return_fraction'], '{:.3f}')} | "
-                         f"{_f(e['median_depth_m'])} | {_f(e['p90_depth_m'])} | {_f(e['mean_reflectance'], '{:.3f}')} | | | | |")
-    return lines
-
-
-def empty_rows(return_fraction, ratio: int, *, empty: float = 0.1, full: float = 0.5) -> np.ndarray:
-    """Indices of the generated rows that are (nearly) empty between returning real rows: return
-    fraction < ``empty`` while every real row around them returns on > ``full`` of its pixels
-    (extrapolated rows count with the one real row above them)."""
-    frac = np.asarray(return_fraction, np.float64)
-    h, r = frac.size, int(ratio)
-    out = []
-    for g in range(h):
-        if g % r == 0 or frac[g] >= empty:
-            continue
-        a = g - g % r
-        around = [a] + ([a + r] if a + r < h else [])
-        if all(frac[n] > full for n in around):
-            out.append(g)
-    return np.asarray(out, np.int64)
-
-
-def _paragraph(res: dict) -> str:
-    """The short reading of one sensor, from its numbers."""
-    scans = res["scans"]
-    case = res["case"]
-
-    def mean(model, part, key):
-        vals = [s["summary"][model][part][key] if part != "steps" else s["summary"][model]["steps"][key]
-                for s in scans if model in s["summary"]]
-        vals = [v for v in vals if math.isfinite(v)]
-        return float(np.mean(vals)) if vals else math.nan
-
-    real_ret = mean("fill", "real", "return_fraction")
-    bits = [f"Over {len(scans)} scan(s) the real rows return on {100 * real_ret:.0f} % of their pixels."]
-    for m in [m for m in MODELS if m in res["clouds"]]:
-        gen_ret = mean(m, "generated", "return_fraction")
-        ratio = mean(m, "steps", "step_ratio")
-        outside = mean(m, "steps", "outside_fraction")
-        refl_g, refl_r = mean(m, "generated", "mean_reflectance"), mean(m, "real", "mean_reflectance")
-        bits.append(
-            f"{m}: generated rows return on {100 * gen_ret:.0f} % of pixels ({'fewer' if gen_ret < real_ret else 'more'} than the "
-            f"real rows), their depth steps to the real neighbours are {ratio:.2f}× the real-to-real step (fill: "
-            f"{mean('fill', 'steps', 'step_ratio'):.2f}×) and {100 * outside:.1f} % of their pixels lie outside the depth "
-            f"bracket of the two real rows around them (fill: {100 * mean('fill', 'steps', 'outside_fraction'):.1f} %); "
-            f"mean reflectance {refl_g:.3f} vs {refl_r:.3f} on the real rows.")
-        if gen_ret > 0.99 and real_ret < 0.95:
-            bits.append(f"{m} never leaves a generated pixel empty: where the real rows have no return (sky, beyond "
-                        f"{res['geom'].dense.image_spec.max_depth:g} m, the vehicle's shadow) it invents points.")
-        elev = np.asarray(res["geom"].dense.image_spec.beam_elevations_deg)
-        holes = [empty_rows(sc["rows"][m]["return_fraction"], res["geom"].ratio) for sc in scans if m in sc["rows"]]
-        if holes and any(h.size for h in holes):
-            worst = max(holes, key=len)
-            bits.append(f"{m} leaves {', '.join(str(len(h)) for h in holes)} generated row(s) per scan (nearly) empty between "
-                        f"returning real rows, at {', '.join(f'{elev[g]:+.1f}°' for g in worst)} in the worst scan "
-                        f"(the model was trained on +3..-24.6°).")
-        ext = mean(m, "extrapolated", "return_fraction")
-        if math.isfinite(ext):
-            bits.append(f"{m}'s extrapolated row below the lowest beam returns on {100 * ext:.0f} % of its pixels"
-                        + (": points at an elevation the sensor never measures." if ext > 0.05 else "."))
-    for m, err in res["errors"].items():
-        bits.append(f"**`--model {m}` fails here**: the command skips every file with “{err}”.")
-    if "mae" in res:
-        mae = res["mae"]
-        fill = mae["fill"]["masked"]
-        parts = ", ".join(f"{k} {v['masked']:.3f} m ({v['masked'] / fill:.2f}× fill)" for k, v in mae.items() if k != "fill")
-        bits.append(f"Against the thinned-out beams (ground truth): depth MAE of the generated rows, fill {fill:.3f} m, {parts}.")
-    if case.sensor == "vlp32c":
-        bits.append("The VLP-32C's beams are far from uniform (0.33° apart around the horizon, 9.4° between the two lowest), so the "
-                    "halfway rows of ×2 sit at very different spacings, none like the 0.44° rows the model was trained on.")
-    return " ".join(bits)
-
-
-def write_markdown(results: list, skipped: list, out_md: Path, fig_dir: Path, command: str, total_s: float, *,
-                   steps: int = STEPS) -> Path:
-    """``OUT.md``: how it was made, per sensor a paragraph, tables and the figure, then the skipped scans."""
-    rel = Path(fig_dir.name) if fig_dir.parent == out_md.parent else fig_dir
-    lines = [
-        "# `lidarup upsample` on other sensors",
-        "",
-        f"Generated by `{command}` ({total_s:.0f} s on this machine); every number below comes from it. Each "
-        f"real 32-beam scan was upsampled as `lidarup upsample --sensor S FILES` does it (sparse mode, seed {SEED}, "
-        f"batch {BATCH}; the same library calls, checked against the command itself below), once with "
-        f"`--model diffusion` ({steps} steps) and once with `--model regression`. The Ouster frame has 128 beams, "
-        "more than the packaged models' 64 rows, so it is thinned and upsampled back through the same calls with "
-        "the thinned sensor (`sparse_sensor(get_sensor('os1-128'), k)`, the library path for a sensor without a "
-        "preset); there the thinned-out beams are a ground truth. "
-        "No ground truth exists for a real 32-beam scan, so the generated rows are compared with the real rows "
-        "around them; `fill` (validity-aware linear interpolation of the same real rows) is the reference.",
-        "",
-        "Columns: *return fraction* = pixels with a return / columns; *median / p90 depth* and *mean refl.* over the "
-        "pixels with a return; *step to real neighbours* = median |depth of a generated pixel − depth of the real "
-        "pixel above or below it|; *real-real step* = the same between the two real rows around it; *step ratio* = "
-        "their quotient (≈ 0.5 on a smooth surface halfway between its beams at ×2; ≈ 1 when a generated row "
-        "jumps as far as a new beam would); *outside bracket* = generated pixels whose depth lies more than "
-        f"{100 * BRACKET_TOL:.0f} % outside the depths of both real neighbours (a point off the surface they span; "
-        "0 for `fill` by construction). Interior generated rows only; the row after the lowest beam "
-        "(no real row below it) is listed on its own. The model sees depths up to its 80 m limit only.",
-        "",
-    ]
-    for res in results:
-        case = res["case"]
-        lines += [f"## {case.title}", ""]
-        if "missing" in res:
-            lines += [f"Not run: {res['missing']}.", ""]
-            continue
-        lines += [f"Files ({len(res['files'])}): " + ", ".join(f"`{f}`" for f in res["files"]) + ".",
-                  f"Geometry: {res['geometry']}. Sampling time (first call includes compilation): "
-                  + ", ".join(f"{m} {t:.1f} s" for m, t in res["timing"].items()) + ".", ""]
-        if "cli" in res:
-            lines += [f"Check, the first file through the `lidarup upsample` command itself (`--format npz`): "
-                      + "; ".join(f"`--model {m}`: {t}" for m, t in res["cli"].items()) + ".", ""]
-        if case.thin:
-            el = np.asarray(res["geom"].input.image_spec.beam_elevations_deg)
-            step = case.thin // res["geom"].ratio
-            lines += [f"The frame's {res['native_points']:,} returns: the {res['kept_points']:,} on beams 0, {case.thin}, "
-                      f"{2 * case.thin}, … are the input (a {el.size}-beam sensor, {np.mean(-np.diff(el)):.2f}° apart on "
-                      f"average); the other beams whose number is a multiple of {step} lie on the generated rows "
-                      "and are their truth.", ""]  # fmt: skip
-        lines += [_paragraph(res), ""]
-        fig = res.get("figure")
-        if fig is not None:
-            lines += [f"![{case.name}]({rel / fig.name})", ""]
-        for scan in res["scans"]:
-            gen = ", ".join(f"{m} {n:,}" for m, n in scan["generated_points"].items())
-            lines += [f"**`{scan['path']}`**: {scan['points']:,} points in ({scan['beyond_max']:,} beyond the model's "
-                      f"80 m), generated points: {gen}.", ""]
-            lines += _summary_table(scan) + [""]
-        if "mae" in res:
-            lines += ["| method | depth MAE [m], protocol `masked` (truth: the thinned-out beams) | vs fill | depth MAE where both return [m] | truth returns missed | predicted returns invented |",
-                      "|---|--:|--:|--:|--:|--:|"]  # fmt: skip
-            for k, v in res["mae"].items():
-                lines.append(f"| {k} | {v['masked']:.3f} | {v['masked'] / res['mae']['fill']['masked']:.2f}× | {_f(v['both'], '{:.3f}')} | "
-                             f"{100 * v['missed']:.1f} % | {100 * v['invented']:.1f} % |")
-            lines.append("")
-    if skipped:
-        lines += ["## Scans not used", "", "| files | why |", "|---|---|"]
-        lines += [f"| `{f}` | {why} |" for f, why in skipped] + [""]
-    atomic_write(out_md, lambda f: f.write("\n".join(lines).encode()))
-    return out_md
-
-
-# --------------------------------------------------------------------------------------------
 # Command
 # --------------------------------------------------------------------------------------------
 
@@ -858,7 +433,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         results.append(res)
     skipped = probe_skipped(shared, models)
     command = "python -m experiments.other_sensors " + " ".join(argv if argv is not None else sys.argv[1:])
-    write_markdown(results, skipped, out_md, fig_dir, command.strip(), time.perf_counter() - t0, steps=args.steps)
+    write_markdown(results, skipped, out_md, fig_dir, command.strip(), time.perf_counter() - t0, steps=args.steps, seed=SEED,
+                   batch=BATCH)
     print(f"other_sensors: wrote {out_md}" + ("" if args.no_figures else f" and {fig_dir}/"), file=sys.stderr)
     return 0
 

@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --data-dir (.bin): keep the last K files (sorted by path) out of training for the final score")  # fmt: skip
     p.add_argument("--eval-scans", type=int, default=4, help="held-out scans for the final 4x score (0: skip)")
     p.add_argument("--eval-steps", type=int, default=8, help="sampling steps for the final score")
+    p.add_argument("--no-sample-panels", dest="sample_panels", action="store_false",
+                   help="do not draw a sample panel at each checkpoint (each costs a sampling run and ~2 s of matplotlib)")
     p.add_argument("--skip-bad", action="store_true", help="skip and count unreadable scans instead of stopping")
     p.add_argument("--num-threads", type=int, default=2, help="input-pipeline threads")
     g = p.add_argument_group("multi-host (JAX distributed runtime; see README)")
@@ -187,7 +189,8 @@ def run(args) -> dict:
     parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
     source, description, held_out = build_source(args, config)
     try:
-        options = FitOptions(num_threads=args.num_threads, eval_scans=args.eval_scans, eval_steps=args.eval_steps)
+        options = FitOptions(num_threads=args.num_threads, eval_scans=args.eval_scans, eval_steps=args.eval_steps,
+                             sample_panels=args.sample_panels)
     except ValueError as exc:
         raise SystemExit(str(exc))
     return fit_or_exit(config, source, args.workdir or f"runs/{config.name}", seed=args.seed, init_from=args.init_from,

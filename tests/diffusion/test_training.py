@@ -256,14 +256,14 @@ def test_bfloat16_compute_keeps_float32_master_weights(short_run):
 
 
 def test_tiny_model_overfits_one_batch():
-    cfg = micro_config("c", learning_rate=3e-3, warmup_steps=5, total_steps=1000)
+    cfg = micro_config("c")  # the same compiled step as test_step_donates_state_and_is_deterministic
     state = training.init_train_state(cfg, jax.random.key(0))
     step = training.jit_train_step()
     images = _images(4)
     # evaluate the loss at fixed noise/masks to see learning, not sampling noise
     eval_key = jax.random.key(123)
     loss0 = float(training.loss_and_metrics(state.weights, state, images, eval_key)[0])
-    for _ in range(80):
+    for _ in range(60):  # measured: 0.37x the first loss after 40 steps, 0.19x after 60
         state, metrics = step(state, images)
     loss1 = float(training.loss_and_metrics(state.weights, state, images, eval_key)[0])
     assert np.isfinite(loss1)

@@ -1,21 +1,21 @@
-"""`python -m experiments.finetune` end to end on CPU: split, before / after table, checkpoint."""
+"""`python -m experiments.finetune` end to end on CPU: split, before / after table, checkpoint.
+
+The command runs in-process through its `main(argv)` (what `python -m` calls), which saves a
+second interpreter's imports."""
 
 import dataclasses
 import json
-import os
+import re
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
+from experiments import finetune
 from helpers import FIXTURES, micro_config
 from lidarup_jax.model.checkpoint import restore_params, save_checkpoint
 from lidarup_jax.model.denoiser import init_params
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def test_finetune_end_to_end(tmp_path):
@@ -27,11 +27,11 @@ def test_finetune_end_to_end(tmp_path):
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, prior="column_fill"))
     start = save_checkpoint(tmp_path / "start", init_params(cfg, jax.random.key(0)))
     out = tmp_path / "ft"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
-    cmd = [sys.executable, "-m", "experiments.finetune", "--data-dir", str(data), "--out", str(out), "--init-from", str(start),
-           "--holdout", "2", "--steps", "4", "--mix-synthetic", "2", "--checkpoint-every", "2", "--eval-steps", "2", "--quiet"]
-    res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    argv = ["--data-dir", str(data), "--out", str(out), "--init-from", str(start), "--holdout", "2", "--steps", "4",
+            "--mix-synthetic", "2", "--checkpoint-every", "2", "--eval-steps", "2", "--quiet", "--no-sample-panels"]
+    assert finetune.main(argv) == 0
+    log = [json.loads(line) for line in (out / "logs" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "loss" in r][-1] == 4 and not any(r.get("image") for r in log)  # no panels
     table = (out / "finetune.md").read_text()
     for row in ("Bilinear", "Validity-aware linear", "Ours, before fine-tuning", "Ours, after fine-tuning"):
         assert f"| {row} |" in table
@@ -53,6 +53,5 @@ def test_finetune_needs_a_held_out_scan(tmp_path):
     data = tmp_path / "one"
     data.mkdir()
     shutil.copy(sorted((FIXTURES / "lidar" / "kitti_hdl64e").glob("*.bin"))[0], data / "a.bin")
-    res = subprocess.run([sys.executable, "-m", "experiments.finetune", "--data-dir", str(data), "--out", str(tmp_path / "o")],
-                         cwd=REPO, env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True, text=True, timeout=300)
-    assert res.returncode != 0 and "--holdout 2: need 0 < K < 1" in res.stderr
+    with pytest.raises(SystemExit, match=re.escape("--holdout 2: need 0 < K < 1")):
+        finetune.main(["--data-dir", str(data), "--out", str(tmp_path / "o")])

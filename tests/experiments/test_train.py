@@ -1,13 +1,15 @@
 """`python -m experiments.train` end to end: resume, multi-device, multi-process, kill-and-resume.
 
 Every run is a real subprocess of the command users type. Runs share a persistent compilation
-cache so that each child compiles the (micro) train step once.
+cache so that each child compiles the (micro) train step once, and only the reference run draws
+sample panels (each costs ~3 s of sampling and matplotlib; the other runs pass --no-sample-panels).
 """
 
 import dataclasses
 import json
 import os
 import random
+import re
 import shutil
 import signal
 import socket
@@ -35,7 +37,7 @@ def setup(tmp_path_factory):
     data.mkdir()
     for f in sorted((FIXTURES / "lidar" / "kitti_hdl64e").glob("*.bin")):
         shutil.copy(f, data / f.name)
-    cfg = micro_config("c", batch_size=4, total_steps=12, checkpoint_every=2, log_every=1, keep_checkpoints=20)
+    cfg = micro_config("c", batch_size=4, total_steps=8, checkpoint_every=2, log_every=1, keep_checkpoints=20)
     cfg_path = root / "micro.json"
     cfg_path.write_text(json.dumps(config_to_dict(cfg)))
     return {"root": root, "data": data, "config": cfg, "config_path": cfg_path, "cache": root / "jax-cache"}
@@ -43,7 +45,7 @@ def setup(tmp_path_factory):
 
 def _env(setup, devices=1):
     env = dict(os.environ)
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
     env["JAX_COMPILATION_CACHE_DIR"] = str(setup["cache"])
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     env["JAX_PLATFORMS"] = "cpu"
@@ -51,13 +53,13 @@ def _env(setup, devices=1):
     return env
 
 
-def _cmd(setup, workdir, *extra):
+def _cmd(setup, workdir, *extra, panels=False):
     return [sys.executable, "-m", "experiments.train", "--config", str(setup["config_path"]), "--data-dir", str(setup["data"]),
-            "--workdir", str(workdir), "--num-threads", "1", *extra]
+            "--workdir", str(workdir), "--num-threads", "1", *(() if panels else ("--no-sample-panels",)), *extra]
 
 
-def _run(setup, workdir, *extra, devices=1, check=True):
-    res = subprocess.run(_cmd(setup, workdir, *extra), cwd=REPO, env=_env(setup, devices), capture_output=True, text=True, timeout=600)
+def _run(setup, workdir, *extra, devices=1, check=True, panels=False):
+    res = subprocess.run(_cmd(setup, workdir, *extra, panels=panels), cwd=REPO, env=_env(setup, devices), capture_output=True, text=True, timeout=600)
     if check and res.returncode != 0:
         raise AssertionError(f"train failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
     return res
@@ -77,17 +79,22 @@ def _weights(state):
 @pytest.fixture(scope="module")
 def reference(setup):
     workdir = setup["root"] / "reference"
-    res = _run(setup, workdir)
+    res = _run(setup, workdir, "--checkpoint-every", "4", panels=True)  # panels at steps 4 and 8
     state, step = _final_state(setup, workdir)
-    assert step == 12
+    assert step == 8
     return {"state": state, "stdout": res.stdout, "workdir": workdir}
 
 
-def test_help_lists_options():
-    res = subprocess.run([sys.executable, "-m", "experiments.train", "--config", "c", "--help"], cwd=REPO, capture_output=True, text=True)
-    assert res.returncode == 0
-    for flag in ("--config", "--data-dir", "--workdir", "--steps", "--batch-size", "--seed", "--dataset", "--coordinator-address"):
-        assert flag in res.stdout
+def test_help_lists_options(capsys):
+    from experiments.train import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--config", "c", "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    for flag in ("--config", "--data-dir", "--workdir", "--steps", "--batch-size", "--seed", "--dataset", "--coordinator-address",
+                 "--no-sample-panels"):
+        assert flag in out
 
 
 def test_augment_and_precision_flags_override_the_config():
@@ -111,19 +118,21 @@ def test_augment_and_precision_flags_override_the_config():
 
 def test_training_reports_and_resumes(setup, reference):
     out = reference["stdout"]
-    assert "done: 12 steps" in out and "loss fell from" in out and "checkpoint (EMA weights) in" in out
+    assert "done: 8 steps" in out and "loss fell from" in out and "checkpoint (EMA weights) in" in out
     assert "float32 compute, augment none" in out  # paper config c: no roll / flip
     assert (reference["workdir"] / "summary.json").exists()
     log = [json.loads(l) for l in (reference["workdir"] / "logs" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in log if "loss" in r] == list(range(1, 13))
-    assert any(r.get("image") == "samples" for r in log), "sample panels are logged at checkpoints"
+    assert [r["step"] for r in log if "loss" in r] == list(range(1, 9))
+    assert [r["step"] for r in log if r.get("image") == "samples"] == [4, 8], "sample panels are logged at checkpoints"
     assert list((reference["workdir"] / "logs").glob("events.out.tfevents.*")), "TensorBoard event file"
-    # continuing the finished run to 14 steps resumes from step 12
+    # continuing the finished run to 10 steps resumes from step 8; without panels none are logged
     workdir = setup["root"] / "continued"
     shutil.copytree(reference["workdir"], workdir)
-    res = _run(setup, workdir, "--steps", "14")
-    assert "resumed from step 12" in res.stdout
-    assert _final_state(setup, workdir)[1] == 14
+    res = _run(setup, workdir, "--steps", "10")
+    assert "resumed from step 8" in res.stdout
+    assert _final_state(setup, workdir)[1] == 10
+    log = [json.loads(l) for l in (workdir / "logs" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if r.get("image") == "samples"] == [4, 8]
 
 
 def test_four_devices_match_one(setup, reference):
@@ -131,7 +140,7 @@ def test_four_devices_match_one(setup, reference):
     res = _run(setup, workdir, devices=4)
     assert "4 device(s)" in res.stdout
     state, step = _final_state(setup, workdir)
-    assert step == 12
+    assert step == 8
     for a, b in zip(_weights(reference["state"]), _weights(state)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
@@ -163,7 +172,7 @@ def test_two_processes_match_one(setup, reference):
     assert "2 device(s) in 2 process(es)" in outs[0][0]
     assert "done:" not in outs[1][0], "only process 0 logs"
     state, step = _final_state(setup, workdir)
-    assert step == 12
+    assert step == 8
     for a, b in zip(_weights(reference["state"]), _weights(state)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
@@ -177,7 +186,7 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(setup, reference)
     workdir = setup["root"] / "killed"
     rng = random.Random(1234)
     kills = 0
-    for target in (2, 6, 8):  # kill after these checkpoints exist, plus a random delay
+    for target in (2, 4):  # kill after these checkpoints exist (of 2, 4, 6, 8), plus a random delay
         proc = subprocess.Popen(_cmd(setup, workdir), cwd=REPO, env=_env(setup), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.time() + 300
         while time.time() < deadline and proc.poll() is None:
@@ -193,7 +202,7 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(setup, reference)
     res = _run(setup, workdir)
     assert "resumed from step" in res.stdout
     state, step = _final_state(setup, workdir)
-    assert step == 12
+    assert step == 8
     for a, b in zip(_weights(reference["state"]), _weights(state)):
         np.testing.assert_array_equal(a, b)
 
@@ -224,7 +233,7 @@ def test_holdout_real_synthetic_mix_and_init_from(setup, reference, tmp_path):
     cmd = [sys.executable, "-m", "experiments.train", "--init-from", str(ckpt), "--data-dir", str(setup["data"]),
            "--workdir", str(workdir), "--num-threads", "1", "--holdout", "1", "--repeat-real", "3",
            "--mix-synthetic", "4", "--steps", "3", "--eval-scans", "1", "--checkpoint-every", "3",
-           "--precision", "bfloat16"]  # a float32 checkpoint fine-tuned with bf16 compute
+           "--precision", "bfloat16", "--no-sample-panels"]  # a float32 checkpoint fine-tuned with bf16 compute
     res = subprocess.run(cmd, cwd=REPO, env=_env(setup), capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     assert "3 .bin scans under" in res.stdout and "1 held out: odometry00_000015.bin" in res.stdout
@@ -244,5 +253,8 @@ def test_holdout_real_synthetic_mix_and_init_from(setup, reference, tmp_path):
     (("--init-from", "/nonexistent/ckpt"), "--init-from"),
 ])
 def test_bad_split_and_init_are_one_line_errors(setup, tmp_path, extra, message):
-    res = _run(setup, tmp_path / "bad", *extra, check=False)
-    assert res.returncode != 0 and message in (res.stderr + res.stdout)
+    from experiments.train import main  # in-process: the checks run before any training
+
+    with pytest.raises(SystemExit, match=re.escape(message)) as exit_info:
+        main(_cmd(setup, tmp_path / "bad", *extra)[3:])
+    assert exit_info.value.code not in (0, None)
