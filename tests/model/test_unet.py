@@ -145,6 +145,10 @@ def test_conv2d_gradients_match_the_plain_conv(circular, dtype, tol):
         want = np.asarray(want, np.float32)
         np.testing.assert_allclose(np.asarray(got, np.float32), want, atol=tol * np.abs(want).max(), rtol=0)
     np.testing.assert_allclose(np.asarray(unet.conv2d(x, k, None, circular), np.float32), np.asarray(plain(x, k), np.float32), atol=0, rtol=0)
+    if jax.default_backend() == "cpu":  # the CPU path: 9 tap matmuls, one conv (the input gradient)
+        grads = jax.jit(jax.grad(lambda a, b: unet.conv2d(a, b, None, circular).sum(), argnums=(0, 1)))
+        text = grads.lower(x, k).as_text()
+        assert text.count("stablehlo.convolution") == 1 and text.count("stablehlo.dot_general") == 9
 
 
 def test_group_norm_matches_numpy():
