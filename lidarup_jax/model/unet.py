@@ -49,9 +49,6 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
 * Convs are ``lax.conv_general_dilated`` NHWC/HWIO; zero padding along H is the conv's own
   padding, the circular columns along W are concatenated inside the (fused) normalise + SiLU
   pass that produces the conv input, so they cost no extra pass.
-* On CPU a conv's kernel gradient is one matmul per tap (`_conv_same`'s custom VJP), not XLA
-  CPU's conv with dy as the kernel (other backends keep XLA's): 1.5-3x faster per layer, and the config-c training step at batch 1
-  went from 12.6 s to 9.7 s (2-core AMD EPYC; identical loss). The input gradient is XLA's.
 * GroupNorm statistics come from per-channel sums of x and x^2 (no centred copy), combined per
   group with one-hot matmuls (see `group_norm_stats`); a conv's bias is folded into the
   AdaGN statistics instead of being added to the conv output in a separate pass.
@@ -162,54 +159,6 @@ def _pad_axis(x: jax.Array, axis: int, before: int, after: int, circular: bool) 
     return jnp.pad(x, pads)
 
 
-def _conv_same(x: jax.Array, kernel: jax.Array, padding: tuple) -> jax.Array:
-    """``lax.conv_general_dilated`` at stride 1 (NHWC x HWIO, explicit ``padding``); on CPU its
-    kernel gradient is one matmul per tap (`_conv_same_bwd`)."""
-    return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
-
-
-_conv_same = jax.custom_vjp(_conv_same, nondiff_argnums=(2,))
-
-
-def _conv_same_fwd(x, kernel, padding):
-    return _conv_same(x, kernel, padding), (x, kernel)
-
-
-def _kernel_grad_by_taps(x, dy, kernel, padding):
-    """(kh, kw, C, O) kernel gradient: for each tap (i, j), the input window shifted by (i, j) as
-    an (N, C) matrix, transposed, times dy as (N, O), N = B·H·W (float32 accumulation)."""
-    kh, kw, cin, cout = kernel.shape
-    b, h, w, _ = dy.shape
-    xp = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
-    dy_rows = dy.reshape(b * h * w, cout)
-    taps = [jnp.matmul(xp[:, i:i + h, j:j + w, :].reshape(b * h * w, cin).T, dy_rows, preferred_element_type=jnp.float32)
-            for i in range(kh) for j in range(kw)]  # fmt: skip
-    return jnp.stack(taps).reshape(kh, kw, cin, cout).astype(kernel.dtype)
-
-
-def _kernel_grad_by_xla(x, dy, kernel, padding):
-    """The kernel gradient XLA derives from the conv (cuDNN / the TPU's own on accelerators)."""
-    _, k_vjp = jax.vjp(lambda k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=_DN), kernel)
-    return k_vjp(dy)[0]
-
-
-def _conv_same_bwd(padding, residuals, dy):
-    """Input gradient: XLA's own transpose of the conv (as fast as the forward conv on CPU).
-    Kernel gradient: on CPU `_kernel_grad_by_taps`, elsewhere XLA's (`lax.platform_dependent`
-    picks at lowering). XLA CPU's own kernel gradient (a conv with dy as a B·H·W-sized kernel)
-    ran at 21 GFLOP/s against 59 for the tap matmuls (3x3, 1x64x1024x128 -> 128, float32,
-    2-core AMD EPYC; the same result to 1e-5 relative)."""
-    x, kernel = residuals
-    _, x_vjp = jax.vjp(lambda x_: lax.conv_general_dilated(x_, kernel, (1, 1), padding, dimension_numbers=_DN), x)
-    (dx,) = x_vjp(dy)
-    dkernel = lax.platform_dependent(x, dy, kernel, cpu=lambda *a: _kernel_grad_by_taps(*a, padding),
-                                     default=lambda *a: _kernel_grad_by_xla(*a, padding))
-    return dx, dkernel
-
-
-_conv_same.defvjp(_conv_same_fwd, _conv_same_bwd)
-
-
 def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bool) -> jax.Array:
     """Stride-1 'same' conv, NHWC x HWIO (odd kernel sizes).
 
@@ -226,7 +175,7 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
             padding = ((ph, ph), (0, 0))
         else:
             padding = ((ph, ph), (pw, pw))
-        y = _conv_same(x, kernel, padding)
+        y = lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
     if bias is not None:
         y = y + bias
     return y

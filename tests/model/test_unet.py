@@ -125,32 +125,6 @@ def test_conv2d_padding(circular, ksize):
     np.testing.assert_allclose(got, np_conv(x, k, b, circular), atol=1e-4)
 
 
-@pytest.mark.parametrize("circular", [True, False])
-@pytest.mark.parametrize("dtype, tol", [("float32", 1e-5), ("bfloat16", 2e-2)])
-def test_conv2d_gradients_match_the_plain_conv(circular, dtype, tol):
-    """conv2d's own backward (kernel gradient as one matmul per tap) gives the gradients that
-    autodiff of the plain padded `lax` conv gives, for both paddings, through jit."""
-    x = jnp.asarray(RNG.normal(size=(2, 6, 8, 3)), dtype)
-    k = jnp.asarray(RNG.normal(size=(3, 3, 3, 5)), dtype)
-    dy = jnp.asarray(RNG.normal(size=(2, 6, 8, 5)), dtype)
-
-    def plain(x, k):
-        xp = jnp.concatenate([x[:, :, -1:], x, x[:, :, :1]], axis=2) if circular else jnp.pad(x, ((0, 0), (0, 0), (1, 1), (0, 0)))
-        return jax.lax.conv_general_dilated(xp, k, (1, 1), ((1, 1), (0, 0)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-
-    ours = jax.jit(lambda x, k: jax.vjp(lambda a, b: unet.conv2d(a, b, None, circular), x, k)[1](dy))(x, k)
-    ref = jax.vjp(plain, x, k)[1](dy)
-    for got, want in zip(ours, ref):
-        assert got.dtype == want.dtype and got.shape == want.shape
-        want = np.asarray(want, np.float32)
-        np.testing.assert_allclose(np.asarray(got, np.float32), want, atol=tol * np.abs(want).max(), rtol=0)
-    np.testing.assert_allclose(np.asarray(unet.conv2d(x, k, None, circular), np.float32), np.asarray(plain(x, k), np.float32), atol=0, rtol=0)
-    if jax.default_backend() == "cpu":  # the CPU path: 9 tap matmuls, one conv (the input gradient)
-        grads = jax.jit(jax.grad(lambda a, b: unet.conv2d(a, b, None, circular).sum(), argnums=(0, 1)))
-        text = grads.lower(x, k).as_text()
-        assert text.count("stablehlo.convolution") == 1 and text.count("stablehlo.dot_general") == 9
-
-
 def test_group_norm_matches_numpy():
     x = (RNG.normal(size=(2, 4, 6, 16)) * 3 + 2).astype(np.float32)
     got = np.asarray(unet.group_norm(jnp.asarray(x), 4, 1e-6))
