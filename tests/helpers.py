@@ -42,3 +42,25 @@ def micro_cli_params(name: str = "micro-cli", height: int = 64, attention: bool 
     params = init_params(config, jax.random.key(0))
     return params.replace(weights=jax.tree_util.tree_map(
         lambda w: w + 0.01 * jax.numpy.cos(jax.numpy.arange(w.size).reshape(w.shape)), params.weights))
+
+
+def write_synthetic_split(root: Path, parts=("train", "train", "val")) -> Path:
+    """Generated scans ``root/scans/s{i}.bin`` (KITTI .bin, `synthetic_scan(i)`), one scene each,
+    and a split file ``root/split.tsv`` naming scan i's part ``parts[i]`` with its SHA-256 and
+    point count, as `lidarup_jax.data.splits` reads it. Returns the split file's path."""
+    import hashlib
+
+    import numpy as np
+
+    from lidarup_jax.data import splits, synthetic_scan
+
+    (root / "scans").mkdir(parents=True, exist_ok=True)
+    lines = ["\t".join(splits.COLUMNS)]
+    for i, part in enumerate(parts):
+        data = synthetic_scan(i).astype(np.float32).tobytes()
+        (root / "scans" / f"s{i}.bin").write_bytes(data)
+        sha = hashlib.sha256(data).hexdigest()
+        lines.append("\t".join([f"scans/s{i}.bin", part, f"scene{i}", "0", sha, str(len(data) // 16), "test", "generated"]))
+    split = root / "split.tsv"
+    split.write_text("\n".join(lines) + "\n")
+    return split

@@ -2,7 +2,6 @@
 restore and upsample(..., steps=2); and the packaged student."""
 
 import dataclasses
-import hashlib
 import json
 
 import jax
@@ -10,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import write_synthetic_split
 from experiments import distill as run
-from lidarup_jax.data import splits, synthetic_scan
 from lidarup_jax.diffusion.sampling import upsample
 from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params, save_checkpoint
 from lidarup_jax.model.config import DiffusionConfig, ImageSpec, ModelConfig, load_config
@@ -33,14 +32,7 @@ def setup(tmp_path_factory):
     params = init_params(cfg, jax.random.key(0))
     params = params.replace(weights=jax.tree_util.tree_map(lambda w: w + 0.02 * jnp.cos(jnp.arange(w.size).reshape(w.shape)), params.weights))
     save_checkpoint(root / "teacher", params, step=1)
-    lines = ["\t".join(splits.COLUMNS)]
-    for i, part in enumerate(("train", "train", "val")):
-        data = synthetic_scan(i).astype(np.float32).tobytes()
-        (root / "scans").mkdir(exist_ok=True)
-        (root / "scans" / f"s{i}.bin").write_bytes(data)
-        sha = hashlib.sha256(data).hexdigest()
-        lines.append("\t".join([f"scans/s{i}.bin", part, f"scene{i}", "0", sha, str(len(data) // 16), "test", "generated"]))
-    (root / "split.tsv").write_text("\n".join(lines) + "\n")
+    write_synthetic_split(root)  # scans/s0, s1 (train), s2 (val); split.tsv
     common = ["--data-dir", str(root), "--split", str(root / "split.tsv"), "--teacher", str(root / "teacher"),
               "--final-steps", "2", "--stage-steps", "2", "--batch-size", "2", "--crop-width", "32",
               "--checkpoint-every", "1", "--log-every", "1", "--lr", "1e-3", "--warmup", "0"]  # fmt: skip

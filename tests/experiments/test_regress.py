@@ -1,17 +1,16 @@
 """experiments.regress end to end on a tiny image: train, exact resume, validate, export."""
 
 import dataclasses
-import hashlib
 import json
 
 import jax
 import numpy as np
 import pytest
 
+from helpers import write_synthetic_split
 from experiments import regress
 from lidarup_jax.model.checkpoint import restore_params
 from lidarup_jax.model.config import ImageSpec, ModelConfig, config_to_dict, load_config
-from lidarup_jax.data import splits, synthetic_scan
 from lidarup_jax.regression import is_regression_model
 
 
@@ -27,14 +26,7 @@ def setup(tmp_path_factory):
         train=dataclasses.replace(base.train, crop_width=None),
     )  # fmt: skip
     (root / "tiny.json").write_text(json.dumps(config_to_dict(cfg)))
-    lines = ["\t".join(splits.COLUMNS)]
-    for i, part in enumerate(("train", "train", "val")):
-        data = synthetic_scan(i).astype(np.float32).tobytes()
-        (root / "scans" / f"s{i}.bin").parent.mkdir(exist_ok=True)
-        (root / "scans" / f"s{i}.bin").write_bytes(data)
-        sha = hashlib.sha256(data).hexdigest()
-        lines.append("\t".join([f"scans/s{i}.bin", part, f"scene{i}", "0", sha, str(len(data) // 16), "test", "generated"]))
-    (root / "split.tsv").write_text("\n".join(lines) + "\n")
+    write_synthetic_split(root)  # scans/s0, s1 (train), s2 (val); split.tsv
     common = ["--data-dir", str(root), "--split", str(root / "split.tsv"), "--config", str(root / "tiny.json"),
               "--batch-size", "2", "--crop-width", "32", "--checkpoint-every", "1", "--log-every", "1", "--steps", "2"]  # fmt: skip
     return root, common
