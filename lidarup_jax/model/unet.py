@@ -49,6 +49,10 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
 * Convs are ``lax.conv_general_dilated`` NHWC/HWIO; zero padding along H is the conv's own
   padding, the circular columns along W are concatenated inside the (fused) normalise + SiLU
   pass that produces the conv input, so they cost no extra pass.
+* On CPU a conv's kernel gradient is one matmul per tap where `kernel_grad_by_taps_pays` says
+  that beats XLA's own (a conv with dy as a B·H·W-sized kernel, 11-80 GFLOP/s on such
+  layers); the config-c training step at batch 1 went from 14.3-15.5 s to 7.9-8.1 s (2-core AMD
+  EPYC, the same loss). The input gradient is always XLA's; accelerators keep XLA's for both.
 * GroupNorm statistics come from per-channel sums of x and x^2 (no centred copy), combined per
   group with one-hot matmuls (see `group_norm_stats`); a conv's bias is folded into the
   AdaGN statistics instead of being added to the conv output in a separate pass.
@@ -159,6 +163,68 @@ def _pad_axis(x: jax.Array, axis: int, before: int, after: int, circular: bool) 
     return jnp.pad(x, pads)
 
 
+def kernel_grad_by_taps_pays(batch: int, height: int, width: int, cin: int, cout: int) -> bool:
+    """Whether, on CPU, `_kernel_grad_by_taps` beats XLA's own kernel gradient for a 3x3 conv of
+    a (batch, height, width, cin) image to cout channels (static shapes, so a pure rule: the
+    same network always gets the same gradient code, and a resumed run stays bit-identical).
+
+    Measured per layer on a 2-core AMD EPYC (float32, jax 0.10.2, medians of 5; ms XLA / taps):
+    XLA's is slow for wide images with 32+ channels (1x64x1024 64->64: 433 / 110; 8x32x512
+    32->32: 226 / 80; 1x32x512 64->64: 32 / 26) and behind at 128+ channels (1x16x256 256->256:
+    59 / 40; 1x8x128 512->512: 69 / 38); it wins with 16 channels (8x64x128 16->16: 7.4 / 11;
+    8x64x1024 16->16: 75 / 120) and on narrow crops (8x64x128 32->32: 34 / 41; 8x16x32
+    128->32: 7.0 / 8.3). ``batch`` and ``height`` did not move the choice.
+    """
+    narrow = min(cin, cout)
+    return narrow >= 32 and (width >= 256 or narrow >= 128)
+
+
+def _conv_taps_grad(x: jax.Array, kernel: jax.Array, padding: tuple) -> jax.Array:
+    """``lax.conv_general_dilated`` at stride 1 (NHWC x HWIO, explicit ``padding``) whose
+    gradient is `_conv_taps_grad_bwd` (the kernel gradient by tap matmuls on CPU)."""
+    return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
+
+
+_conv_taps_grad = jax.custom_vjp(_conv_taps_grad, nondiff_argnums=(2,))
+
+
+def _conv_taps_grad_fwd(x, kernel, padding):
+    return _conv_taps_grad(x, kernel, padding), (x, kernel)
+
+
+def _kernel_grad_by_taps(x, dy, kernel, padding):
+    """(kh, kw, C, O) kernel gradient: for each tap (i, j), the input window shifted by (i, j) as
+    an (N, C) matrix, transposed, times dy as (N, O), N = B·H·W (float32 accumulation)."""
+    kh, kw, cin, cout = kernel.shape
+    b, h, w, _ = dy.shape
+    xp = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
+    dy_rows = dy.reshape(b * h * w, cout)
+    taps = [jnp.matmul(xp[:, i:i + h, j:j + w, :].reshape(b * h * w, cin).T, dy_rows, preferred_element_type=jnp.float32)
+            for i in range(kh) for j in range(kw)]  # fmt: skip
+    return jnp.stack(taps).reshape(kh, kw, cin, cout).astype(kernel.dtype)
+
+
+def _kernel_grad_by_xla(x, dy, kernel, padding):
+    """The kernel gradient XLA derives from the conv (cuDNN's / the TPU's on accelerators)."""
+    _, k_vjp = jax.vjp(lambda k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=_DN), kernel)
+    return k_vjp(dy)[0]
+
+
+def _conv_taps_grad_bwd(padding, residuals, dy):
+    """Input gradient: XLA's own transpose of the conv (as fast as the forward conv on CPU).
+    Kernel gradient: `_kernel_grad_by_taps` on CPU, XLA's elsewhere (`lax.platform_dependent`
+    picks at lowering)."""
+    x, kernel = residuals
+    _, x_vjp = jax.vjp(lambda x_: lax.conv_general_dilated(x_, kernel, (1, 1), padding, dimension_numbers=_DN), x)
+    (dx,) = x_vjp(dy)
+    dkernel = lax.platform_dependent(x, dy, kernel, cpu=lambda *a: _kernel_grad_by_taps(*a, padding),
+                                     default=lambda *a: _kernel_grad_by_xla(*a, padding))
+    return dx, dkernel
+
+
+_conv_taps_grad.defvjp(_conv_taps_grad_fwd, _conv_taps_grad_bwd)
+
+
 def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bool) -> jax.Array:
     """Stride-1 'same' conv, NHWC x HWIO (odd kernel sizes).
 
@@ -175,7 +241,12 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
             padding = ((ph, ph), (0, 0))
         else:
             padding = ((ph, ph), (pw, pw))
-        y = lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
+        out_h = x.shape[1] + sum(padding[0]) - kh + 1
+        out_w = x.shape[2] + sum(padding[1]) - kw + 1
+        if kernel_grad_by_taps_pays(x.shape[0], out_h, out_w, kernel.shape[2], kernel.shape[3]):
+            y = _conv_taps_grad(x, kernel, padding)
+        else:  # plain autodiff: XLA's kernel gradient
+            y = lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
     if bias is not None:
         y = y + bias
     return y

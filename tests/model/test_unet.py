@@ -125,6 +125,64 @@ def test_conv2d_padding(circular, ksize):
     np.testing.assert_allclose(got, np_conv(x, k, b, circular), atol=1e-4)
 
 
+@pytest.mark.parametrize("circular", [True, False])
+@pytest.mark.parametrize("shape, dtype, tol", [
+    ((2, 6, 8, 3, 5), "float32", 1e-5),        # XLA's kernel gradient (the rule says no)
+    ((1, 4, 256, 32, 32), "float32", 1e-5),    # the tap-matmul kernel gradient
+    ((1, 4, 256, 32, 32), "bfloat16", 2e-2),
+])  # fmt: skip
+def test_conv2d_gradients_match_the_plain_conv(circular, shape, dtype, tol):
+    """conv2d's gradients (through jit) are the ones autodiff of the plain padded `lax` conv
+    gives, on both sides of `kernel_grad_by_taps_pays`, and its forward is the plain conv's."""
+    b, h, w, cin, cout = shape
+    x = jnp.asarray(RNG.normal(size=(b, h, w, cin)), dtype)
+    k = jnp.asarray(RNG.normal(size=(3, 3, cin, cout)), dtype)
+    dy = jnp.asarray(RNG.normal(size=(b, h, w, cout)), dtype)
+
+    def plain(x, k):
+        xp = jnp.concatenate([x[:, :, -1:], x, x[:, :, :1]], axis=2) if circular else jnp.pad(x, ((0, 0), (0, 0), (1, 1), (0, 0)))
+        return jax.lax.conv_general_dilated(xp, k, (1, 1), ((1, 1), (0, 0)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    ours = jax.jit(lambda x, k: jax.vjp(lambda a, b: unet.conv2d(a, b, None, circular), x, k)[1](dy))(x, k)
+    ref = jax.vjp(plain, x, k)[1](dy)
+    for got, want in zip(ours, ref):
+        assert got.dtype == want.dtype and got.shape == want.shape
+        want = np.asarray(want, np.float32)
+        np.testing.assert_allclose(np.asarray(got, np.float32), want, atol=tol * np.abs(want).max(), rtol=0)
+    np.testing.assert_allclose(np.asarray(unet.conv2d(x, k, None, circular), np.float32), np.asarray(plain(x, k), np.float32), atol=0, rtol=0)
+
+
+def test_kernel_gradient_by_taps_is_chosen_by_shape():
+    """The tap-matmul kernel gradient is used where it was measured faster (wide images with 32+
+    channels, or 128+ channels) and XLA's elsewhere, so the tiny CPU model keeps XLA's."""
+    pays = unet.kernel_grad_by_taps_pays
+    assert pays(1, 64, 1024, 64, 64) and pays(1, 8, 128, 512, 512) and pays(8, 32, 512, 32, 32)
+    assert not pays(8, 64, 128, 16, 16) and not pays(8, 64, 1024, 16, 16) and not pays(8, 64, 128, 32, 32)
+    assert not pays(1, 64, 1024, 64, 2)  # out_conv: 2 output channels
+
+    def kernel_grad_hlo(shape):
+        b, h, w, cin, cout = shape
+        x, dy = jnp.ones((b, h, w, cin)), jnp.ones((b, h, w, cout))
+        grad = jax.jit(lambda k: jax.vjp(lambda k_: unet.conv2d(x, k_, None, True), k)[1](dy)[0])
+        return grad.lower(jnp.ones((3, 3, cin, cout))).as_text()
+
+    assert "convolution" not in kernel_grad_hlo((1, 2, 256, 32, 32))  # tap matmuls on CPU
+    assert "convolution" in kernel_grad_hlo((1, 2, 16, 8, 8))  # XLA's: a conv with dy as kernel
+
+
+def test_kernel_gradient_by_taps_matches_xla():
+    """`_kernel_grad_by_taps` is XLA's kernel gradient, for a non-square kernel and asymmetric
+    padding too."""
+    x = jnp.asarray(RNG.normal(size=(2, 5, 7, 4)), jnp.float32)
+    for kh, kw, padding in ((3, 3, ((1, 1), (0, 0))), (3, 5, ((1, 1), (2, 2))), (1, 3, ((0, 0), (1, 1)))):
+        k = jnp.asarray(RNG.normal(size=(kh, kw, 4, 6)), jnp.float32)
+        out_w = 7 + sum(padding[1]) - kw + 1
+        dy = jnp.asarray(RNG.normal(size=(2, 5, out_w, 6)), jnp.float32)
+        got = unet._kernel_grad_by_taps(x, dy, k, padding)
+        want = unet._kernel_grad_by_xla(x, dy, k, padding)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5 * float(np.abs(want).max()))
+
+
 def test_group_norm_matches_numpy():
     x = (RNG.normal(size=(2, 4, 6, 16)) * 3 + 2).astype(np.float32)
     got = np.asarray(unet.group_norm(jnp.asarray(x), 4, 1e-6))
