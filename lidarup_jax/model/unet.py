@@ -53,6 +53,9 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
   that beats XLA's own (a conv with dy as a B·H·W-sized kernel, 11-80 GFLOP/s on such
   layers); the config-c training step at batch 1 went from 14.3-15.5 s to 7.9-8.1 s (2-core AMD
   EPYC, the same loss). The input gradient is always XLA's; accelerators keep XLA's for both.
+* On CPU, float32 3x3 convs with 128+ channels on 4,096+ pixels run as Winograd F(4x4, 3x3)
+  (`winograd_tile`, `winograd_conv3x3`): 2.25 instead of 9 multiply-adds per output and channel
+  pair, for ~1e-5 relative rounding; config c's forward at batch 1 1.81-1.83 s -> 1.58-1.76 s.
 * GroupNorm statistics come from per-channel sums of x and x^2 (no centred copy), combined per
   group with one-hot matmuls (see `group_norm_stats`); a conv's bias is folded into the
   AdaGN statistics instead of being added to the conv output in a separate pass.
@@ -163,6 +166,86 @@ def _pad_axis(x: jax.Array, axis: int, before: int, after: int, circular: bool) 
     return jnp.pad(x, pads)
 
 
+# Winograd F(m, 3) transforms (Lavin & Gray 2016): a 3-tap correlation y = A^T [(G g) * (B^T d)]
+# over an (m + 2)-tap input tile d gives m outputs; applied along H and then W for 3x3 kernels.
+# Integer B^T and A^T (points 0, +-1, +-2 for m = 4), so the input and output transforms are
+# exact adds and small-integer multiplies; only G carries fractions.
+_WINOGRAD = {
+    2: (np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float64),
+        np.array([[1, 0, 0], [1 / 2, 1 / 2, 1 / 2], [1 / 2, -1 / 2, 1 / 2], [0, 0, 1]], np.float64),
+        np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float64)),
+    4: (np.array([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
+                  [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]], np.float64),
+        np.array([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
+                  [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], np.float64),
+        np.array([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]], np.float64)),
+}  # fmt: skip
+
+
+def _weighted_sum(coefficients, terms):
+    """sum_i c_i * t_i over the non-zero c_i (unit coefficients add or subtract)."""
+    total = None
+    for c, t in zip(coefficients, terms):
+        if c == 0:
+            continue
+        term = t if c == 1 else (-t if c == -1 else t * float(c))
+        total = term if total is None else total + term
+    return total
+
+
+def winograd_conv3x3(xp: jax.Array, kernel: jax.Array, m: int) -> jax.Array:
+    """'Valid' 3x3 correlation of an already padded image by Winograd F(m x m, 3 x 3).
+
+    Args:
+      xp: (B, H + 2, W + 2, C) padded input; H and W divisible by m.
+      kernel: (3, 3, C, O) HWIO.
+      m: output tile size, 2 or 4.
+    Returns:
+      (B, H, W, O), ``lax.conv_general_dilated(xp, kernel, (1, 1), 'VALID')`` up to rounding
+      (float32: ~1e-6 (m = 2) / ~1e-5 (m = 4) of the output's largest magnitude).
+
+    The (m + 2)^2 transformed input planes, (n^2, B * H/m * W/m, C) with n = m + 2, are one fused
+    elementwise pass over strided slices; the products are n^2 batched matmuls against the
+    transformed kernel (n^2, C, O); the output transform is a second fused pass. Per output
+    pixel that is (n/m)^2 = 4 (m = 2) or 2.25 (m = 4) multiply-adds per (C, O) pair instead of 9.
+    """
+    bt, g, at = _WINOGRAD[m]
+    n = m + 2
+    b, hp, wp, c = xp.shape
+    h, w, o = hp - 2, wp - 2, kernel.shape[-1]
+    if h % m or w % m or kernel.shape[:2] != (3, 3):
+        raise ValueError(f"winograd_conv3x3: needs a 3x3 kernel and H, W divisible by {m}; got {xp.shape}, {kernel.shape}")
+    th, tw = h // m, w // m
+    tiles = [[lax.slice(xp, (0, i, j, 0), (b, i + m * (th - 1) + 1, j + m * (tw - 1) + 1, c), (1, m, m, 1))
+              for j in range(n)] for i in range(n)]  # tiles[i][j]: (B, th, tw, C) = d[i, j] of every tile
+    along_h = [[_weighted_sum(bt[r], [tiles[i][j] for i in range(n)]) for r in range(n)] for j in range(n)]
+    planes = jnp.stack([_weighted_sum(bt[q], [along_h[j][r] for j in range(n)]) for r in range(n) for q in range(n)])
+    planes = planes.reshape(n * n, b * th * tw, c)
+    gm = jnp.asarray(g, kernel.dtype)
+    kernel_planes = jnp.einsum("ri,ijco,qj->rqco", gm, kernel, gm).reshape(n * n, c, o)
+    prod = lax.dot_general(planes, kernel_planes, (((2,), (1,)), ((0,), (0,)))).reshape(n, n, b, th, tw, o)
+    along_h = [_weighted_sum(at[p], [prod[r] for r in range(n)]) for p in range(m)]  # along_h[p]: (n, B, th, tw, O)
+    out = [jnp.stack([_weighted_sum(at[q], [along_h[p][r] for r in range(n)]) for q in range(m)], axis=3) for p in range(m)]
+    return jnp.stack(out, axis=2).reshape(b, h, w, o)  # (B, th, m, tw, m, O) -> (B, H, W, O)
+
+
+def winograd_tile(batch: int, height: int, width: int, cin: int, cout: int) -> int:
+    """The Winograd output tile (4) for a float32 3x3 'same' conv of a (batch, height, width,
+    cin) image to cout channels on CPU, or 0 for XLA's direct conv (static shapes, so a pure
+    rule, like `kernel_grad_by_taps_pays`).
+
+    F(4x4, 3x3) where both channel counts are 128+ and the image has 4,096+ pixels per batch:
+    config c's levels 2 and 3 at batch 1 (measured forward of the whole network, 2-core AMD
+    EPYC, medians of 5: 1.81 -> 1.58 s and 1.83 -> 1.76 s in two runs; batch 4, where level 4
+    qualifies too: 7.57 -> 6.77 s). F(4, 3) on the 64-channel level 1 made the forward slower
+    (1.86 s); F(2, 3) on levels 2-4 gained less (1.74 s); a 512-channel 8x128 level at batch 1
+    spends more on the transformed kernel (36 x C x O) than it saves.
+    """
+    if min(cin, cout) >= 128 and batch * height * width >= 4096 and height % 4 == 0 and width % 4 == 0:
+        return 4
+    return 0
+
+
 def kernel_grad_by_taps_pays(batch: int, height: int, width: int, cin: int, cout: int) -> bool:
     """Whether, on CPU, `_kernel_grad_by_taps` beats XLA's own kernel gradient for a 3x3 conv of
     a (batch, height, width, cin) image to cout channels (static shapes, so a pure rule: the
@@ -179,17 +262,33 @@ def kernel_grad_by_taps_pays(batch: int, height: int, width: int, cin: int, cout
     return narrow >= 32 and (width >= 256 or narrow >= 128)
 
 
-def _conv_taps_grad(x: jax.Array, kernel: jax.Array, padding: tuple) -> jax.Array:
-    """``lax.conv_general_dilated`` at stride 1 (NHWC x HWIO, explicit ``padding``) whose
-    gradient is `_conv_taps_grad_bwd` (the kernel gradient by tap matmuls on CPU)."""
+def _plain_conv(x, kernel, padding):
     return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
 
 
-_conv_taps_grad = jax.custom_vjp(_conv_taps_grad, nondiff_argnums=(2,))
+def _conv_forward(x, kernel, padding, tile):
+    """The stride-1 conv; with ``tile`` > 0, by `winograd_conv3x3` on CPU (other backends
+    keep XLA's conv; `lax.platform_dependent` picks at lowering)."""
+    if not tile:
+        return _plain_conv(x, kernel, padding)
+
+    def winograd(x, kernel):
+        return winograd_conv3x3(jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0))), kernel, tile)
+
+    return lax.platform_dependent(x, kernel, cpu=winograd, default=lambda x, k: _plain_conv(x, k, padding))
 
 
-def _conv_taps_grad_fwd(x, kernel, padding):
-    return _conv_taps_grad(x, kernel, padding), (x, kernel)
+def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, taps: bool) -> jax.Array:
+    """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`:
+    forward by Winograd F(tile, 3) (``tile`` > 0), kernel gradient by tap matmuls (``taps``)."""
+    return _conv_forward(x, kernel, padding, tile)
+
+
+_conv_cpu = jax.custom_vjp(_conv_cpu, nondiff_argnums=(2, 3, 4))
+
+
+def _conv_cpu_fwd(x, kernel, padding, tile, taps):
+    return _conv_forward(x, kernel, padding, tile), (x, kernel)
 
 
 def _kernel_grad_by_taps(x, dy, kernel, padding):
@@ -206,23 +305,26 @@ def _kernel_grad_by_taps(x, dy, kernel, padding):
 
 def _kernel_grad_by_xla(x, dy, kernel, padding):
     """The kernel gradient XLA derives from the conv (cuDNN's / the TPU's on accelerators)."""
-    _, k_vjp = jax.vjp(lambda k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=_DN), kernel)
+    _, k_vjp = jax.vjp(lambda k: _plain_conv(x, k, padding), kernel)
     return k_vjp(dy)[0]
 
 
-def _conv_taps_grad_bwd(padding, residuals, dy):
+def _conv_cpu_bwd(padding, tile, taps, residuals, dy):
     """Input gradient: XLA's own transpose of the conv (as fast as the forward conv on CPU).
-    Kernel gradient: `_kernel_grad_by_taps` on CPU, XLA's elsewhere (`lax.platform_dependent`
-    picks at lowering)."""
+    Kernel gradient: with ``taps``, `_kernel_grad_by_taps` on CPU and XLA's elsewhere
+    (`lax.platform_dependent` picks at lowering); without, XLA's."""
     x, kernel = residuals
-    _, x_vjp = jax.vjp(lambda x_: lax.conv_general_dilated(x_, kernel, (1, 1), padding, dimension_numbers=_DN), x)
+    _, x_vjp = jax.vjp(lambda x_: _plain_conv(x_, kernel, padding), x)
     (dx,) = x_vjp(dy)
-    dkernel = lax.platform_dependent(x, dy, kernel, cpu=lambda *a: _kernel_grad_by_taps(*a, padding),
-                                     default=lambda *a: _kernel_grad_by_xla(*a, padding))
+    if taps:
+        dkernel = lax.platform_dependent(x, dy, kernel, cpu=lambda *a: _kernel_grad_by_taps(*a, padding),
+                                         default=lambda *a: _kernel_grad_by_xla(*a, padding))
+    else:
+        dkernel = _kernel_grad_by_xla(x, dy, kernel, padding)
     return dx, dkernel
 
 
-_conv_taps_grad.defvjp(_conv_taps_grad_fwd, _conv_taps_grad_bwd)
+_conv_cpu.defvjp(_conv_cpu_fwd, _conv_cpu_bwd)
 
 
 def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bool) -> jax.Array:
@@ -243,10 +345,13 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
             padding = ((ph, ph), (pw, pw))
         out_h = x.shape[1] + sum(padding[0]) - kh + 1
         out_w = x.shape[2] + sum(padding[1]) - kw + 1
-        if kernel_grad_by_taps_pays(x.shape[0], out_h, out_w, kernel.shape[2], kernel.shape[3]):
-            y = _conv_taps_grad(x, kernel, padding)
-        else:  # plain autodiff: XLA's kernel gradient
-            y = lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
+        shape = (x.shape[0], out_h, out_w, kernel.shape[2], kernel.shape[3])
+        taps = kernel_grad_by_taps_pays(*shape)
+        tile = winograd_tile(*shape) if (kh, kw) == (3, 3) and x.dtype == jnp.float32 else 0
+        if taps or tile:
+            y = _conv_cpu(x, kernel, padding, tile, taps)
+        else:  # XLA's conv, and plain autodiff
+            y = _plain_conv(x, kernel, padding)
     if bias is not None:
         y = y + bias
     return y

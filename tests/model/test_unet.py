@@ -183,6 +183,46 @@ def test_kernel_gradient_by_taps_matches_xla():
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5 * float(np.abs(want).max()))
 
 
+@pytest.mark.parametrize("m, tol", [(2, 2e-6), (4, 2e-5)])
+def test_winograd_conv3x3_is_the_valid_correlation(m, tol):
+    """Winograd F(m, 3) gives lax's 'valid' 3x3 correlation of the padded image, and refuses
+    sizes its tiles do not divide."""
+    xp = jnp.asarray(RNG.normal(size=(2, 8 + 2, 12 + 2, 5)), jnp.float32)
+    k = jnp.asarray(RNG.normal(size=(3, 3, 5, 7)), jnp.float32)
+    want = np.asarray(jax.lax.conv_general_dilated(xp, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")))
+    got = np.asarray(jax.jit(unet.winograd_conv3x3, static_argnums=2)(xp, k, m))
+    np.testing.assert_allclose(got, want, rtol=0, atol=tol * np.abs(want).max())
+    with pytest.raises(ValueError, match="divisible"):
+        unet.winograd_conv3x3(jnp.zeros((1, 8 + 2, 10 + 2, 5)), k, 4)
+
+
+def test_winograd_is_chosen_by_shape_and_keeps_conv2d_and_its_gradients():
+    """conv2d takes Winograd F(4, 3) on CPU for float32 convs with 128+ channels on 4,096+
+    pixels (and divisible sizes) and XLA's conv elsewhere (bfloat16 included); the result and
+    both gradients stay those of the plain conv."""
+    tile = unet.winograd_tile
+    assert tile(1, 32, 512, 128, 128) == 4 and tile(1, 16, 256, 256, 256) == 4 and tile(4, 8, 128, 512, 512) == 4
+    assert tile(1, 64, 1024, 64, 64) == 0 and tile(1, 8, 128, 512, 512) == 0 and tile(1, 32, 510, 128, 128) == 0
+
+    x = jnp.asarray(RNG.normal(size=(1, 8, 512, 128)), jnp.float32)
+    k = jnp.asarray(RNG.normal(size=(3, 3, 128, 128)) / 30, jnp.float32)
+    dy = jnp.asarray(RNG.normal(size=(1, 8, 512, 128)), jnp.float32)
+
+    def plain(x, k):
+        xp = jnp.concatenate([x[:, :, -1:], x, x[:, :, :1]], axis=2)
+        return jax.lax.conv_general_dilated(xp, k, (1, 1), ((1, 1), (0, 0)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    forward = jax.jit(lambda x, k: unet.conv2d(x, k, None, True))
+    assert "convolution" not in forward.lower(x, k).as_text()  # Winograd on CPU
+    assert "convolution" in forward.lower(x.astype(jnp.bfloat16), k.astype(jnp.bfloat16)).as_text()
+    want = np.asarray(plain(x, k))
+    np.testing.assert_allclose(np.asarray(forward(x, k)), want, rtol=0, atol=2e-5 * np.abs(want).max())
+    ours = jax.jit(lambda x, k: jax.vjp(lambda a, b: unet.conv2d(a, b, None, True), x, k)[1](dy))(x, k)
+    for got, ref in zip(ours, jax.vjp(plain, x, k)[1](dy)):
+        ref = np.asarray(ref)
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+
+
 def test_group_norm_matches_numpy():
     x = (RNG.normal(size=(2, 4, 6, 16)) * 3 + 2).astype(np.float32)
     got = np.asarray(unet.group_norm(jnp.asarray(x), 4, 1e-6))
