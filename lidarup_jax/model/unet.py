@@ -53,9 +53,10 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
   that beats XLA's own (a conv with dy as a B·H·W-sized kernel, 11-80 GFLOP/s on such
   layers); the config-c training step at batch 1 went from 14.3-15.5 s to 7.9-8.1 s (2-core AMD
   EPYC, the same loss). The input gradient is always XLA's; accelerators keep XLA's for both.
-* On CPU, float32 3x3 convs with 128+ channels on 4,096+ pixels run as Winograd F(4x4, 3x3)
-  (`winograd_tile`, `winograd_conv3x3`): 2.25 instead of 9 multiply-adds per output and channel
-  pair, for ~1e-5 relative rounding; config c's forward at batch 1 1.81-1.83 s -> 1.58-1.76 s.
+* On CPU, undifferentiated float32 3x3 convs with 128+ channels on 4,096+ pixels run as
+  Winograd F(4x4, 3x3) (`winograd_tile`, `winograd_conv3x3`): 2.25 instead of 9 multiply-adds
+  per output and channel pair, for ~1e-5 relative rounding; config c's forward at batch 1
+  1.81-1.83 s -> 1.58-1.76 s. Training keeps the direct conv (no gain there, slower compile).
 * GroupNorm statistics come from per-channel sums of x and x^2 (no centred copy), combined per
   group with one-hot matmuls (see `group_norm_stats`); a conv's bias is folded into the
   AdaGN statistics instead of being added to the conv output in a separate pass.
@@ -280,7 +281,8 @@ def _conv_forward(x, kernel, padding, tile):
 
 def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, taps: bool) -> jax.Array:
     """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`:
-    forward by Winograd F(tile, 3) (``tile`` > 0), kernel gradient by tap matmuls (``taps``)."""
+    undifferentiated (sampling), by Winograd F(tile, 3) where ``tile`` > 0; differentiated
+    (training), XLA's conv forward and the kernel gradient by tap matmuls where ``taps``."""
     return _conv_forward(x, kernel, padding, tile)
 
 
@@ -288,7 +290,10 @@ _conv_cpu = jax.custom_vjp(_conv_cpu, nondiff_argnums=(2, 3, 4))
 
 
 def _conv_cpu_fwd(x, kernel, padding, tile, taps):
-    return _conv_forward(x, kernel, padding, tile), (x, kernel)
+    """The forward under differentiation: XLA's conv. Winograd here left config c's training
+    step where it was (9.93 / 9.72 s without, 10.04 s with, batch 1, 2-core AMD EPYC) and
+    made its compile slower (42-48 s against 63 s), so training keeps the direct conv."""
+    return _plain_conv(x, kernel, padding), (x, kernel)
 
 
 def _kernel_grad_by_taps(x, dy, kernel, padding):
