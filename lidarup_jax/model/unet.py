@@ -336,7 +336,9 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
     """Stride-1 'same' conv, NHWC x HWIO (odd kernel sizes).
 
     Zeros along the height; circular (``circular=True``) or zeros along the width. A 1x1
-    kernel is a plain matmul.
+    kernel is a plain matmul. On CPU, layers that `kernel_grad_by_taps_pays` / `winograd_tile`
+    pick get the tap-matmul kernel gradient / the Winograd forward (`_conv_cpu`); the result is
+    the same conv up to float32 rounding.
     """
     kh, kw = kernel.shape[:2]
     if kh == 1 and kw == 1:
