@@ -259,7 +259,8 @@ def compare_torch(args, report: Report) -> list[dict]:
     report(f"# ours vs the PyTorch twin: config {args.config} ({count_parameters(params):,} weights), "
            f"{spec.height}x{spec.width}, {env['device']}")
     report(f"host: {env['host']}; jax {env['jax']}, torch {torch.__version__} ({torch.get_num_threads()} threads), "
-           f"python {env['python']}; load average at the start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+           f"python {env['python']}; load average at the start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; "
+           f"GLIBC_TUNABLES={env['glibc_tunables'] or '(unset)'}")
     sizes = args.peak_sizes or ((1024, 2048, 4096) if jax.default_backend() == "cpu" else (4096, 8192))
     peaks = {"JAX float32": measure_peak("float32", sizes)[0], "JAX bfloat16": measure_peak("bfloat16", sizes)[0]}
     tdev = torch.device("cuda" if jax.default_backend() == "gpu" and torch.cuda.is_available() else "cpu")

@@ -31,6 +31,11 @@ Examples::
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # before the heavy imports: the process may restart with huge pages on
+    from lidarup_jax.huge_pages import reexec_with_huge_pages
+
+    reexec_with_huge_pages()
+
 import argparse
 import dataclasses
 import json
@@ -256,7 +261,7 @@ def _env() -> dict:
     device = jax.devices()[0]
     return {"device": f"{device.platform}:{getattr(device, 'device_kind', '?')}", "num_devices": jax.device_count(),
             "jax": jax.__version__, "python": platform.python_version(), "host": cpu_description(),
-            "cpu_count": os.cpu_count()}
+            "cpu_count": os.cpu_count(), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
 
 
 def _time_steps(args, params, sparse, base, gflop, peak, t_fwd, report, records):
@@ -308,7 +313,7 @@ def run(args, report: Report) -> list[dict]:
 
     env = _env()
     report(f"# lidarup-jax speed: config {args.config}, {env['device']}, jax {env['jax']}, python {env['python']}")
-    report(f"host: {env['host']}")
+    report(f"host: {env['host']}; GLIBC_TUNABLES={env['glibc_tunables'] or '(unset)'}")
     records: list[dict] = []
     compile_info = {}
     if not args.no_compile_check:

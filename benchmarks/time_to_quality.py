@@ -18,6 +18,11 @@ channels-last and under CPU bfloat16 autocast, in the same run, and the ratios a
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # before the heavy imports: the process may restart with huge pages on
+    from lidarup_jax.huge_pages import reexec_with_huge_pages
+
+    reexec_with_huge_pages()
+
 import argparse
 import json
 import sys
