@@ -3,12 +3,12 @@
 XLA CPU allocates each call's temporary buffer afresh: 5.25 GB for config c's training step at
 batch 1. glibc serves any block over 32 MB with its own ``mmap`` and unmaps it when it is freed,
 so every step touches 1.3 million new 4 KiB pages. On a 2-core AMD EPYC KVM guest the kernel
-spent 3.3-3.8 s of CPU time per step faulting them in. glibc's ``glibc.malloc.hugetlb=1``
+spent 3.3-5.9 s of CPU time per step faulting them in. glibc's ``glibc.malloc.hugetlb=1``
 tunable marks those blocks for transparent huge pages (``madvise``), which cut the faults to about
-6,000. Kernel time fell to 1.5-1.7 s, and the step went from 11.3-12.5 s to 9.4-10.0 s in the same
-session (`benchmarks/RESULTS.md`). A tunable is read only when a process starts. So the entry
-points that run long jitted loops (`experiments.train`, `benchmarks.speed`,
-`benchmarks.time_to_quality`) call `reexec_with_huge_pages` first thing. It re-executes the same
+6,000 and the kernel time to 1.5-2.9 s. The step, timed alone in alternating runs, went from a
+median of 15.35 s to 12.95 s (`benchmarks/RESULTS.md`). A tunable is read only when a process
+starts. So the entry points that run long jitted loops (`experiments.train`,
+`benchmarks.speed`, `benchmarks.time_to_quality`) call `reexec_with_huge_pages` first thing. It re-executes the same
 command line with the tunable added, once, and only where it can help:
 
   * Linux with glibc 2.35 or newer (older glibc has no such tunable);
