@@ -267,23 +267,20 @@ def _plain_conv(x, kernel, padding):
     return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_DN)
 
 
-def _conv_forward(x, kernel, padding, tile):
-    """The stride-1 conv; with ``tile`` > 0, by `winograd_conv3x3` on CPU (other backends
-    keep XLA's conv; `lax.platform_dependent` picks at lowering)."""
-    if not tile:
-        return _plain_conv(x, kernel, padding)
-
-    def winograd(x, kernel):
-        return winograd_conv3x3(jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0))), kernel, tile)
-
-    return lax.platform_dependent(x, kernel, cpu=winograd, default=lambda x, k: _plain_conv(x, k, padding))
+def _pad_hw(x, padding):
+    """Zero-pad (B, H, W, C) by the conv's ((top, bottom), (left, right))."""
+    return jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
 
 
 def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, taps: bool) -> jax.Array:
     """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`:
-    undifferentiated (sampling), by Winograd F(tile, 3) where ``tile`` > 0; differentiated
+    undifferentiated (sampling), by Winograd F(tile, 3) where ``tile`` > 0 (on CPU only;
+    `lax.platform_dependent` picks at lowering, other backends keep XLA's conv); differentiated
     (training), XLA's conv forward and the kernel gradient by tap matmuls where ``taps``."""
-    return _conv_forward(x, kernel, padding, tile)
+    if not tile:
+        return _plain_conv(x, kernel, padding)
+    return lax.platform_dependent(x, kernel, cpu=lambda x, k: winograd_conv3x3(_pad_hw(x, padding), k, tile),
+                                  default=lambda x, k: _plain_conv(x, k, padding))
 
 
 _conv_cpu = jax.custom_vjp(_conv_cpu, nondiff_argnums=(2, 3, 4))
@@ -301,7 +298,7 @@ def _kernel_grad_by_taps(x, dy, kernel, padding):
     an (N, C) matrix, transposed, times dy as (N, O), N = B·H·W (float32 accumulation)."""
     kh, kw, cin, cout = kernel.shape
     b, h, w, _ = dy.shape
-    xp = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
+    xp = _pad_hw(x, padding)
     dy_rows = dy.reshape(b * h * w, cout)
     taps = [jnp.matmul(xp[:, i:i + h, j:j + w, :].reshape(b * h * w, cin).T, dy_rows, preferred_element_type=jnp.float32)
             for i in range(kh) for j in range(kw)]  # fmt: skip
