@@ -49,10 +49,13 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
 * Convs are ``lax.conv_general_dilated`` NHWC/HWIO; zero padding along H is the conv's own
   padding, the circular columns along W are concatenated inside the (fused) normalise + SiLU
   pass that produces the conv input, so they cost no extra pass.
-* On CPU a conv's kernel gradient is one matmul per tap where `kernel_grad_by_taps_pays` says
-  that beats XLA's own (a conv with dy as a B·H·W-sized kernel, 11-80 GFLOP/s on such
-  layers); the config-c training step at batch 1 went from 14.3-15.5 s to 7.9-8.1 s (2-core AMD
-  EPYC, the same loss). The input gradient is always XLA's; accelerators keep XLA's for both.
+* On CPU a conv's kernel gradient is what `kernel_grad_method` picks by shape: Winograd
+  F(4x4, 3x3) (`winograd_kernel_grad3x3`) for float32 3x3 convs with 32+ channels on 4,096+
+  pixels, else one matmul per tap where `kernel_grad_by_taps_pays` says that beats XLA's own
+  (a conv with dy as a B·H·W-sized kernel, 11-80 GFLOP/s on such layers), else XLA's. Taps
+  took the config-c training step at batch 1 from 14.3-15.5 s to 7.9-8.1 s, Winograd then
+  from 10.6-11.6 s to 8.2-8.9 s on a slower day (2-core AMD EPYC, the same loss). The input
+  gradient is always XLA's; accelerators keep XLA's for both.
 * On CPU, undifferentiated float32 3x3 convs with 128+ channels on 4,096+ pixels run as
   Winograd F(4x4, 3x3) (`winograd_tile`, `winograd_conv3x3`): 2.25 instead of 9 multiply-adds
   per output and channel pair, for ~1e-5 relative rounding; config c's forward at batch 1
@@ -194,6 +197,19 @@ def _weighted_sum(coefficients, terms):
     return total
 
 
+def _winograd_tile_slices(xp: jax.Array, m: int) -> list:
+    """The (m + 2)^2 strided views d[i, j] of every m x m output tile's (m + 2) x (m + 2) input
+    window, in row-major (i, j) order, each (B, H/m, W/m, C), of a padded (B, H + 2, W + 2, C)."""
+    n = m + 2
+    b, hp, wp, c = xp.shape
+    h, w = hp - 2, wp - 2
+    if h % m or w % m:
+        raise ValueError(f"Winograd F({m}, 3): needs H and W divisible by {m}; got the padded input {xp.shape}")
+    th, tw = h // m, w // m
+    return [lax.slice(xp, (0, i, j, 0), (b, i + m * (th - 1) + 1, j + m * (tw - 1) + 1, c), (1, m, m, 1))
+            for i in range(n) for j in range(n)]
+
+
 def winograd_conv3x3(xp: jax.Array, kernel: jax.Array, m: int) -> jax.Array:
     """'Valid' 3x3 correlation of an already padded image by Winograd F(m x m, 3 x 3).
 
@@ -214,11 +230,11 @@ def winograd_conv3x3(xp: jax.Array, kernel: jax.Array, m: int) -> jax.Array:
     n = m + 2
     b, hp, wp, c = xp.shape
     h, w, o = hp - 2, wp - 2, kernel.shape[-1]
-    if h % m or w % m or kernel.shape[:2] != (3, 3):
-        raise ValueError(f"winograd_conv3x3: needs a 3x3 kernel and H, W divisible by {m}; got {xp.shape}, {kernel.shape}")
+    if kernel.shape[:2] != (3, 3):
+        raise ValueError(f"winograd_conv3x3: needs a 3x3 kernel; got {kernel.shape}")
+    flat = _winograd_tile_slices(xp, m)
+    tiles = [flat[i * n:(i + 1) * n] for i in range(n)]  # tiles[i][j]: (B, th, tw, C) = d[i, j] of every tile
     th, tw = h // m, w // m
-    tiles = [[lax.slice(xp, (0, i, j, 0), (b, i + m * (th - 1) + 1, j + m * (tw - 1) + 1, c), (1, m, m, 1))
-              for j in range(n)] for i in range(n)]  # tiles[i][j]: (B, th, tw, C) = d[i, j] of every tile
     along_h = [[_weighted_sum(bt[r], [tiles[i][j] for i in range(n)]) for r in range(n)] for j in range(n)]
     planes = jnp.stack([_weighted_sum(bt[q], [along_h[j][r] for j in range(n)]) for r in range(n) for q in range(n)])
     planes = planes.reshape(n * n, b * th * tw, c)
@@ -230,10 +246,49 @@ def winograd_conv3x3(xp: jax.Array, kernel: jax.Array, m: int) -> jax.Array:
     return jnp.stack(out, axis=2).reshape(b, h, w, o)  # (B, th, m, tw, m, O) -> (B, H, W, O)
 
 
+def winograd_kernel_grad3x3(xp: jax.Array, dy: jax.Array, m: int) -> jax.Array:
+    """Kernel gradient of the 'valid' 3x3 correlation of a padded image, by Winograd F(m x m, 3 x 3).
+
+    Args:
+      xp: (B, H + 2, W + 2, C) padded input; H and W divisible by m.
+      dy: (B, H, W, O) cotangent of the output.
+      m: output tile size, 2 or 4.
+    Returns:
+      (3, 3, C, O) float32: sum over pixels p of xp[p + (i, j)]^T dy[p], up to rounding
+      (float32, against a float64 sum: ~1e-6 (m = 2) / ~1e-5 (m = 4) of its largest magnitude).
+
+    The transpose of `winograd_conv3x3`'s products, written out instead of left to autodiff:
+    with V = B^T d B the transformed input tiles and dM = A dY A^T the transformed output
+    cotangent tiles, the transformed kernel's gradient is dU = sum over tiles of V dM (per (C, O)
+    pair, elementwise over the (m + 2)^2 planes), one batched matmul contracting the tiles, and
+    the kernel's is G^T dU G. Both tile transforms are small dense matmuls (kron(B^T, B^T) and
+    kron(A^T, A^T)^T) over stacked strided views, which compile in a fraction of the time of
+    the equivalent elementwise sums. Per pixel that is (m + 2)^2 / m^2 = 2.25 (m = 4) multiply-
+    adds per (C, O) pair instead of the 9 of one matmul per tap, on 2.25x copies of x and dy
+    instead of 9 shifted copies of x.
+    """
+    bt, g, at = _WINOGRAD[m]
+    n = m + 2
+    b, h, w, o = dy.shape
+    c = xp.shape[-1]
+    if xp.shape[:3] != (b, h + 2, w + 2):
+        raise ValueError(f"winograd_kernel_grad3x3: the padded input {xp.shape} does not match dy {dy.shape}")
+    tiles = _winograd_tile_slices(xp, m)
+    num_tiles = b * (h // m) * (w // m)
+    f32 = jnp.float32
+    planes = jnp.matmul(jnp.asarray(np.kron(bt, bt), xp.dtype), jnp.stack(tiles).reshape(n * n, num_tiles * c),
+                        preferred_element_type=f32).reshape(n * n, num_tiles, c)
+    dy_tiles = dy.reshape(b, h // m, m, w // m, m, o).transpose(2, 4, 0, 1, 3, 5).reshape(m * m, num_tiles * o)
+    dm = jnp.matmul(jnp.asarray(np.kron(at, at).T, dy.dtype), dy_tiles, preferred_element_type=f32).reshape(n * n, num_tiles, o)
+    du = lax.dot_general(planes, dm, (((1,), (1,)), ((0,), (0,))), preferred_element_type=f32).reshape(n, n, c, o)
+    gm = jnp.asarray(g, f32)
+    return jnp.einsum("ri,rqco,qj->ijco", gm, du, gm)
+
+
 def winograd_tile(batch: int, height: int, width: int, cin: int, cout: int) -> int:
     """The Winograd output tile (4) for a float32 3x3 'same' conv of a (batch, height, width,
     cin) image to cout channels on CPU, or 0 for XLA's direct conv (static shapes, so a pure
-    rule, like `kernel_grad_by_taps_pays`).
+    rule, like `kernel_grad_method`).
 
     F(4x4, 3x3) where both channel counts are 128+ and the image has 4,096+ pixels per batch:
     config c's levels 2 and 3 at batch 1 (measured forward of the whole network, 2-core AMD
@@ -245,6 +300,26 @@ def winograd_tile(batch: int, height: int, width: int, cin: int, cout: int) -> i
     if min(cin, cout) >= 128 and batch * height * width >= 4096 and height % 4 == 0 and width % 4 == 0:
         return 4
     return 0
+
+
+def kernel_grad_method(batch: int, height: int, width: int, cin: int, cout: int, winograd: bool = True) -> str:
+    """How `conv2d` computes, on CPU, the kernel gradient of a 'same' conv of a (batch, height,
+    width, cin) image to cout channels: "winograd" (`winograd_kernel_grad3x3`, F(4x4, 3x3)),
+    "taps" (`_kernel_grad_by_taps`) or "xla" (XLA's own). ``winograd``: whether the layer may
+    take it at all (a float32 3x3 conv). Static shapes, so a pure rule: the same network always
+    gets the same gradient code, and a resumed run stays bit-identical.
+
+    Winograd where both channel counts are 32+ on 4,096+ pixels per batch (and H, W divisible by
+    4); measured per layer on a 2-core AMD EPYC (float32, jax 0.10.2, medians of 7; ms taps /
+    Winograd): 1x64x1024 64->64: 153 / 72; 1x64x1024 128->64: 221 / 142; 1x32x512 128->128:
+    80 / 45; 1x16x256 256->256: 55 / 25; 8x32x512 32->32: 94 / 73; 8x64x128 32->32: 66 / 35
+    (XLA 62); 1x32x512 64->64: 33 / 15. Not on config c's 1x8x128 512->512 (1,024 pixels):
+    53 / 59. With 16 channels XLA's stays faster (8x64x128 16->16: XLA 6.6, Winograd 12.8).
+    Elsewhere, the tap matmuls where `kernel_grad_by_taps_pays`, else XLA's.
+    """
+    if winograd and min(cin, cout) >= 32 and batch * height * width >= 4096 and height % 4 == 0 and width % 4 == 0:
+        return "winograd"
+    return "taps" if kernel_grad_by_taps_pays(batch, height, width, cin, cout) else "xla"
 
 
 def kernel_grad_by_taps_pays(batch: int, height: int, width: int, cin: int, cout: int) -> bool:
@@ -272,11 +347,12 @@ def _pad_hw(x, padding):
     return jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
 
 
-def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, taps: bool) -> jax.Array:
+def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, kernel_grad: str) -> jax.Array:
     """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`:
     undifferentiated (sampling), by Winograd F(tile, 3) where ``tile`` > 0 (on CPU only;
     `lax.platform_dependent` picks at lowering, other backends keep XLA's conv); differentiated
-    (training), XLA's conv forward and the kernel gradient by tap matmuls where ``taps``."""
+    (training), XLA's conv forward and the kernel gradient by ``kernel_grad``
+    (`kernel_grad_method`)."""
     if not tile:
         return _plain_conv(x, kernel, padding)
     return lax.platform_dependent(x, kernel, cpu=lambda x, k: winograd_conv3x3(_pad_hw(x, padding), k, tile),
@@ -286,7 +362,7 @@ def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, taps: 
 _conv_cpu = jax.custom_vjp(_conv_cpu, nondiff_argnums=(2, 3, 4))
 
 
-def _conv_cpu_fwd(x, kernel, padding, tile, taps):
+def _conv_cpu_fwd(x, kernel, padding, tile, kernel_grad):
     """The forward under differentiation: XLA's conv. Winograd here left config c's training
     step where it was (9.93 / 9.72 s without, 10.04 s with, batch 1, 2-core AMD EPYC) and
     made its compile slower (42-48 s against 63 s), so training keeps the direct conv."""
@@ -311,18 +387,27 @@ def _kernel_grad_by_xla(x, dy, kernel, padding):
     return k_vjp(dy)[0]
 
 
-def _conv_cpu_bwd(padding, tile, taps, residuals, dy):
+def _kernel_grad_by_winograd(x, dy, kernel, padding):
+    """(3, 3, C, O) kernel gradient by `winograd_kernel_grad3x3`, F(4x4, 3x3)."""
+    return winograd_kernel_grad3x3(_pad_hw(x, padding), dy, 4).astype(kernel.dtype)
+
+
+_KERNEL_GRADS = {"taps": _kernel_grad_by_taps, "winograd": _kernel_grad_by_winograd}
+
+
+def _conv_cpu_bwd(padding, tile, kernel_grad, residuals, dy):
     """Input gradient: XLA's own transpose of the conv (as fast as the forward conv on CPU).
-    Kernel gradient: with ``taps``, `_kernel_grad_by_taps` on CPU and XLA's elsewhere
-    (`lax.platform_dependent` picks at lowering); without, XLA's."""
+    Kernel gradient: ``kernel_grad`` ("taps", "winograd") on CPU and XLA's elsewhere
+    (`lax.platform_dependent` picks at lowering); "xla", XLA's everywhere."""
     x, kernel = residuals
     _, x_vjp = jax.vjp(lambda x_: _plain_conv(x_, kernel, padding), x)
     (dx,) = x_vjp(dy)
-    if taps:
-        dkernel = lax.platform_dependent(x, dy, kernel, cpu=lambda *a: _kernel_grad_by_taps(*a, padding),
-                                         default=lambda *a: _kernel_grad_by_xla(*a, padding))
-    else:
+    if kernel_grad == "xla":
         dkernel = _kernel_grad_by_xla(x, dy, kernel, padding)
+    else:
+        on_cpu = _KERNEL_GRADS[kernel_grad]
+        dkernel = lax.platform_dependent(x, dy, kernel, cpu=lambda *a: on_cpu(*a, padding),
+                                         default=lambda *a: _kernel_grad_by_xla(*a, padding))
     return dx, dkernel
 
 
@@ -333,9 +418,9 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
     """Stride-1 'same' conv, NHWC x HWIO (odd kernel sizes).
 
     Zeros along the height; circular (``circular=True``) or zeros along the width. A 1x1
-    kernel is a plain matmul. On CPU, layers that `kernel_grad_by_taps_pays` / `winograd_tile`
-    pick get the tap-matmul kernel gradient / the Winograd forward (`_conv_cpu`); the result is
-    the same conv up to float32 rounding.
+    kernel is a plain matmul. On CPU, layers get the kernel gradient `kernel_grad_method` picks
+    and, where `winograd_tile` says so, the Winograd forward (`_conv_cpu`); the result is the
+    same conv up to float32 rounding.
     """
     kh, kw = kernel.shape[:2]
     if kh == 1 and kw == 1:
@@ -350,10 +435,11 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
         out_h = x.shape[1] + sum(padding[0]) - kh + 1
         out_w = x.shape[2] + sum(padding[1]) - kw + 1
         shape = (x.shape[0], out_h, out_w, kernel.shape[2], kernel.shape[3])
-        taps = kernel_grad_by_taps_pays(*shape)
-        tile = winograd_tile(*shape) if (kh, kw) == (3, 3) and x.dtype == jnp.float32 else 0
-        if taps or tile:
-            y = _conv_cpu(x, kernel, padding, tile, taps)
+        float32_3x3 = (kh, kw) == (3, 3) and x.dtype == jnp.float32
+        kernel_grad = kernel_grad_method(*shape, winograd=float32_3x3)
+        tile = winograd_tile(*shape) if float32_3x3 else 0
+        if kernel_grad != "xla" or tile:
+            y = _conv_cpu(x, kernel, padding, tile, kernel_grad)
         else:  # XLA's conv, and plain autodiff
             y = _plain_conv(x, kernel, padding)
     if bias is not None:

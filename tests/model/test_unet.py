@@ -129,11 +129,12 @@ def test_conv2d_padding(circular, ksize):
 @pytest.mark.parametrize("shape, dtype, tol", [
     ((2, 6, 8, 3, 5), "float32", 1e-5),        # XLA's kernel gradient (the rule says no)
     ((1, 4, 256, 32, 32), "float32", 1e-5),    # the tap-matmul kernel gradient
+    ((1, 8, 512, 32, 32), "float32", 5e-5),    # the Winograd F(4, 3) kernel gradient
     ((1, 4, 256, 32, 32), "bfloat16", 2e-2),
 ])  # fmt: skip
 def test_conv2d_gradients_match_the_plain_conv(circular, shape, dtype, tol):
     """conv2d's gradients (through jit) are the ones autodiff of the plain padded `lax` conv
-    gives, on both sides of `kernel_grad_by_taps_pays`, and its forward is the plain conv's."""
+    gives, for each of `kernel_grad_method`'s choices, and its forward is the plain conv's."""
     b, h, w, cin, cout = shape
     x = jnp.asarray(RNG.normal(size=(b, h, w, cin)), dtype)
     k = jnp.asarray(RNG.normal(size=(3, 3, cin, cout)), dtype)
@@ -152,13 +153,21 @@ def test_conv2d_gradients_match_the_plain_conv(circular, shape, dtype, tol):
     np.testing.assert_allclose(np.asarray(unet.conv2d(x, k, None, circular), np.float32), np.asarray(plain(x, k), np.float32), atol=0, rtol=0)
 
 
-def test_kernel_gradient_by_taps_is_chosen_by_shape():
-    """The tap-matmul kernel gradient is used where it was measured faster (wide images with 32+
-    channels, or 128+ channels) and XLA's elsewhere, so the tiny CPU model keeps XLA's."""
+def test_kernel_gradient_method_is_chosen_by_shape():
+    """Winograd where both channel counts are 32+ on 4,096+ pixels of a float32 3x3 conv, tap
+    matmuls where they were measured faster than XLA's, XLA's elsewhere (16-channel layers, the
+    2-channel out_conv)."""
+    method = unet.kernel_grad_method
+    assert method(1, 64, 1024, 64, 64) == method(8, 32, 512, 32, 32) == method(8, 64, 128, 32, 32) == "winograd"
+    assert method(1, 8, 128, 512, 512) == "taps"  # 1,024 pixels
+    assert method(1, 64, 1024, 64, 64, winograd=False) == "taps"  # bfloat16, or not 3x3
+    assert method(1, 64, 1022, 64, 64) == "taps"  # width not divisible by 4
+    assert method(8, 64, 128, 16, 16) == method(8, 64, 1024, 16, 16) == "xla"
+    assert method(8, 64, 128, 32, 32, winograd=False) == "xla"
+    assert method(1, 64, 1024, 64, 2) == "xla"  # out_conv: 2 output channels
     pays = unet.kernel_grad_by_taps_pays
     assert pays(1, 64, 1024, 64, 64) and pays(1, 8, 128, 512, 512) and pays(8, 32, 512, 32, 32)
     assert not pays(8, 64, 128, 16, 16) and not pays(8, 64, 1024, 16, 16) and not pays(8, 64, 128, 32, 32)
-    assert not pays(1, 64, 1024, 64, 2)  # out_conv: 2 output channels
 
     def kernel_grad_hlo(shape):
         b, h, w, cin, cout = shape
@@ -167,7 +176,24 @@ def test_kernel_gradient_by_taps_is_chosen_by_shape():
         return grad.lower(jnp.ones((3, 3, cin, cout))).as_text()
 
     assert "convolution" not in kernel_grad_hlo((1, 2, 256, 32, 32))  # tap matmuls on CPU
+    assert "convolution" not in kernel_grad_hlo((1, 16, 256, 32, 32))  # Winograd on CPU
     assert "convolution" in kernel_grad_hlo((1, 2, 16, 8, 8))  # XLA's: a conv with dy as kernel
+
+
+@pytest.mark.parametrize("m, tol", [(2, 2e-6), (4, 3e-5)])
+def test_winograd_kernel_gradient_is_the_tap_sum(m, tol):
+    """`winograd_kernel_grad3x3` is the 3x3 'valid' correlation's kernel gradient (a float64
+    sum over pixels of each tap's window times dy), and refuses sizes its tiles do not divide."""
+    xp = RNG.normal(size=(2, 8 + 2, 12 + 2, 5))
+    dy = RNG.normal(size=(2, 8, 12, 7))
+    want = np.stack([np.einsum("bhwc,bhwo->co", xp[:, i:i + 8, j:j + 12], dy) for i in range(3) for j in range(3)]).reshape(3, 3, 5, 7)
+    got = jax.jit(unet.winograd_kernel_grad3x3, static_argnums=2)(jnp.asarray(xp, jnp.float32), jnp.asarray(dy, jnp.float32), m)
+    assert got.shape == (3, 3, 5, 7) and got.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=tol * np.abs(want).max())
+    with pytest.raises(ValueError, match="divisible"):
+        unet.winograd_kernel_grad3x3(jnp.zeros((1, 8 + 2, 10 + 2, 5)), jnp.zeros((1, 8, 10, 7)), 4)
+    with pytest.raises(ValueError, match="does not match"):
+        unet.winograd_kernel_grad3x3(jnp.zeros((1, 8 + 2, 12 + 2, 5)), jnp.zeros((1, 8, 8, 7)), 4)
 
 
 def test_kernel_gradient_by_taps_matches_xla():
