@@ -38,7 +38,7 @@ from lidarup_jax.diffusion.keys import DEFAULT_KEY_SEED, per_sample_keys, sample
 from lidarup_jax.diffusion.masks import upsample_mask
 from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
 from lidarup_jax.diffusion.summary import filter_uncertain, summarize_samples
-from lidarup_jax.model.denoiser import denoise_cached, precompute_coord_term
+from lidarup_jax.model.denoiser import denoise_cached, precompute_coord_term, precompute_winograd_planes
 from lidarup_jax.model.params import ModelParams
 
 __all__ = [
@@ -154,11 +154,12 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, nois
             return noise
 
     x = jnp.where(generate, first, target_known)
-    coord_term = precompute_coord_term(params)  # loop-invariant: computed once, outside the scan
+    # loop-invariant: computed once, outside the scan
+    coord_term, planes = precompute_coord_term(params), precompute_winograd_planes(params)
 
     def body(x, inputs):
         logsnr_t, logsnr_s, step_noise = inputs
-        out = denoise_cached(params, coord_term, x, jnp.full((batch,), logsnr_t), prior=prior)
+        out = denoise_cached(params, coord_term, x, jnp.full((batch,), logsnr_t), prior=prior, winograd_planes=planes)
         eps = diffusion.eps_from_output(out, x, logsnr_t, cfg.prediction)
         x = step_fn(x, eps, logsnr_t, logsnr_s, draw(step_noise), clip)
         x = jnp.where(generate, x, target_known)
@@ -351,10 +352,10 @@ def sample_repaint(
         def draw_known(index):
             return noises[index[1]]
 
-    coord_term = precompute_coord_term(params)
+    coord_term, planes = precompute_coord_term(params), precompute_winograd_planes(params)
 
     def down(x, lam_t, lam_s, source):
-        out = denoise_cached(params, coord_term, x, jnp.full((batch,), lam_t))
+        out = denoise_cached(params, coord_term, x, jnp.full((batch,), lam_t), winograd_planes=planes)
         eps = diffusion.eps_from_output(out, x, lam_t, cfg.prediction)
         x_unknown = diffusion.ancestral_step(x, eps, lam_t, lam_s, draw_step(source), cfg.clip_x0)
         x_known_s = diffusion.q_sample(x_known, lam_s, draw_known(source))

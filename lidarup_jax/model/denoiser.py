@@ -9,6 +9,12 @@ contribution of the coordinate features is then computed once:
     term = precompute_coord_term(params)                          # (1,H,W,C_0), outside the loop
     eps = denoise_cached(params, term, x_t, log_snr)              # == denoise(params, x_t, log_snr)
 
+and so are the Winograd planes of the wide 3x3 kernels, which lets the CPU take Winograd on
+layers where transforming the kernel on every call would cost more than it saves:
+
+    planes = precompute_winograd_planes(params)                   # outside the loop
+    eps = denoise_cached(params, term, x_t, log_snr, winograd_planes=planes)  # == up to ~1e-5
+
 Both functions are pure; pass ``params`` (and ``term``) as jit arguments, never close over them.
 """
 
@@ -25,7 +31,7 @@ import numpy as np
 from lidarup_jax.geometry.projection import ray_angles
 from lidarup_jax.model.config import Config, ModelConfig
 from lidarup_jax.model.params import ModelParams, nest_flat_dict
-from lidarup_jax.model.unet import EfficientUNet, level_channels
+from lidarup_jax.model.unet import WINOGRAD_COLLECTION, EfficientUNet, level_channels, winograd_planes_tree
 
 __all__ = [
     "build_unet",
@@ -34,6 +40,7 @@ __all__ = [
     "weight_shapes",
     "denoise",
     "precompute_coord_term",
+    "precompute_winograd_planes",
     "denoise_cached",
 ]
 
@@ -191,10 +198,31 @@ def precompute_coord_term(params: ModelParams, coords: Optional[jax.Array] = Non
     return unet.apply({"params": params.weights}, coords, method=EfficientUNet.coord_term)
 
 
+def precompute_winograd_planes(params: ModelParams) -> dict:
+    """The F(4x4, 3x3) planes of the model's 3x3 kernels with 128+ channels (float32 compute), to
+    reuse across the network calls of a sampling run (`denoise_cached`'s ``winograd_planes``).
+
+    Returns:
+      A nested dict mirroring ``params.weights`` with a (36, C, O) float32 ``planes`` leaf per such
+      conv (config c: 420 MB); ``{}`` for bfloat16 compute, which never takes Winograd.
+    """
+    if params.config.model.compute_dtype != "float32":
+        return {}
+    return winograd_planes_tree(params.weights)
+
+
 def denoise_cached(
-    params: ModelParams, coord_term: jax.Array, x: jax.Array, log_snr: jax.Array, *, prior: Optional[jax.Array] = None
+    params: ModelParams,
+    coord_term: jax.Array,
+    x: jax.Array,
+    log_snr: jax.Array,
+    *,
+    prior: Optional[jax.Array] = None,
+    winograd_planes: Optional[dict] = None,
 ) -> jax.Array:
-    """`denoise` with the coordinate term from `precompute_coord_term` (same H, W as x)."""
+    """`denoise` with the coordinate term from `precompute_coord_term` (same H, W as x) and,
+    optionally, the kernel planes from `precompute_winograd_planes` (the same result up to
+    float32 rounding, ~1e-5 of the output's magnitude; faster on CPU)."""
     x, log_snr = _check_inputs(params, x, log_snr)
     _, h, w, _ = x.shape
     c0 = level_channels(params.config.model)[0]
@@ -207,7 +235,10 @@ def denoise_cached(
         )
     x = _with_prior(params, x, prior)
     unet = _unet(params.config)
-    return unet.apply({"params": params.weights}, x, log_snr, coord_term, method=EfficientUNet.forward_with_coord_term)
+    variables = {"params": params.weights}
+    if winograd_planes:
+        variables[WINOGRAD_COLLECTION] = winograd_planes
+    return unet.apply(variables, x, log_snr, coord_term, method=EfficientUNet.forward_with_coord_term)
 
 
 def denoise(

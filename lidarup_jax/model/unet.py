@@ -60,6 +60,9 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
   Winograd F(4x4, 3x3) (`winograd_tile`, `winograd_conv3x3`): 2.25 instead of 9 multiply-adds
   per output and channel pair, for ~1e-5 relative rounding; config c's forward at batch 1
   1.81-1.83 s -> 1.58-1.76 s. Training keeps the direct conv (no gain there, slower compile).
+  The samplers transform those kernels into Winograd planes once per run, outside the scan
+  (`winograd_planes_tree`; XLA does not hoist the transforms itself), and then also take
+  Winograd on 1,024+ pixels (config c's 8x128 level at batch 1): 8-step sampling 11.2 -> 10.5 s.
 * GroupNorm statistics come from per-channel sums of x and x^2 (no centred copy), combined per
   group with one-hot matmuls (see `group_norm_stats`); a conv's bias is folded into the
   AdaGN statistics instead of being added to the conv output in a separate pass.
@@ -91,6 +94,8 @@ __all__ = [
     "conv2d",
     "group_norm",
     "group_norm_stats",
+    "winograd_planes_tree",
+    "WINOGRAD_COLLECTION",
 ]
 
 RESIDUAL_SCALE = float(np.float32(1.0 / np.sqrt(2.0)))
@@ -210,13 +215,28 @@ def _winograd_tile_slices(xp: jax.Array, m: int) -> list:
             for i in range(n) for j in range(n)]
 
 
-def winograd_conv3x3(xp: jax.Array, kernel: jax.Array, m: int) -> jax.Array:
+def winograd_kernel_planes(kernel: jax.Array, m: int) -> jax.Array:
+    """The Winograd-domain kernel G k G^T of F(m x m, 3 x 3): (3, 3, C, O) HWIO -> ((m + 2)^2, C, O),
+    planes in row-major (r, q) order; what `winograd_conv3x3` multiplies the input tiles by."""
+    if kernel.shape[:2] != (3, 3):
+        raise ValueError(f"winograd_kernel_planes: needs a 3x3 kernel; got {kernel.shape}")
+    n = m + 2
+    g = _WINOGRAD[m][1]
+    # one (n^2 x 9) matmul on the kernel as (9, C * O): no transposes of the (large) kernel, which an
+    # einsum over both kernel axes costs (512 x 512 channels: 61 ms against ~5 ms, 2-core AMD EPYC)
+    planes = jnp.matmul(jnp.asarray(np.kron(g, g), kernel.dtype), kernel.reshape(9, -1), precision=lax.Precision.HIGHEST)
+    return planes.reshape(n * n, kernel.shape[2], kernel.shape[3])
+
+
+def winograd_conv3x3(xp: jax.Array, kernel: jax.Array | None, m: int, planes: jax.Array | None = None) -> jax.Array:
     """'Valid' 3x3 correlation of an already padded image by Winograd F(m x m, 3 x 3).
 
     Args:
       xp: (B, H + 2, W + 2, C) padded input; H and W divisible by m.
-      kernel: (3, 3, C, O) HWIO.
+      kernel: (3, 3, C, O) HWIO, or None when ``planes`` is given.
       m: output tile size, 2 or 4.
+      planes: optional ``winograd_kernel_planes(kernel, m)``, ((m + 2)^2, C, O): transformed once
+        outside a sampling loop instead of on every call.
     Returns:
       (B, H, W, O), ``lax.conv_general_dilated(xp, kernel, (1, 1), 'VALID')`` up to rounding
       (float32: ~1e-6 (m = 2) / ~1e-5 (m = 4) of the output's largest magnitude).
@@ -226,21 +246,21 @@ def winograd_conv3x3(xp: jax.Array, kernel: jax.Array, m: int) -> jax.Array:
     transformed kernel (n^2, C, O); the output transform is a second fused pass. Per output
     pixel that is (n/m)^2 = 4 (m = 2) or 2.25 (m = 4) multiply-adds per (C, O) pair instead of 9.
     """
-    bt, g, at = _WINOGRAD[m]
+    bt, _, at = _WINOGRAD[m]
     n = m + 2
     b, hp, wp, c = xp.shape
-    h, w, o = hp - 2, wp - 2, kernel.shape[-1]
-    if kernel.shape[:2] != (3, 3):
-        raise ValueError(f"winograd_conv3x3: needs a 3x3 kernel; got {kernel.shape}")
+    if planes is None:
+        planes = winograd_kernel_planes(kernel, m)
+    if planes.shape[:2] != (n * n, c):
+        raise ValueError(f"winograd_conv3x3: F({m}, 3) kernel planes must be ({n * n}, {c}, O); got {planes.shape}")
+    h, w, o = hp - 2, wp - 2, planes.shape[-1]
     flat = _winograd_tile_slices(xp, m)
     tiles = [flat[i * n:(i + 1) * n] for i in range(n)]  # tiles[i][j]: (B, th, tw, C) = d[i, j] of every tile
     th, tw = h // m, w // m
     along_h = [[_weighted_sum(bt[r], [tiles[i][j] for i in range(n)]) for r in range(n)] for j in range(n)]
-    planes = jnp.stack([_weighted_sum(bt[q], [along_h[j][r] for j in range(n)]) for r in range(n) for q in range(n)])
-    planes = planes.reshape(n * n, b * th * tw, c)
-    gm = jnp.asarray(g, kernel.dtype)
-    kernel_planes = jnp.einsum("ri,ijco,qj->rqco", gm, kernel, gm).reshape(n * n, c, o)
-    prod = lax.dot_general(planes, kernel_planes, (((2,), (1,)), ((0,), (0,)))).reshape(n, n, b, th, tw, o)
+    tile_planes = jnp.stack([_weighted_sum(bt[q], [along_h[j][r] for j in range(n)]) for r in range(n) for q in range(n)])
+    tile_planes = tile_planes.reshape(n * n, b * th * tw, c)
+    prod = lax.dot_general(tile_planes, planes, (((2,), (1,)), ((0,), (0,)))).reshape(n, n, b, th, tw, o)
     along_h = [_weighted_sum(at[p], [prod[r] for r in range(n)]) for p in range(m)]  # along_h[p]: (n, B, th, tw, O)
     out = [jnp.stack([_weighted_sum(at[q], [along_h[p][r] for r in range(n)]) for q in range(m)], axis=3) for p in range(m)]
     return jnp.stack(out, axis=2).reshape(b, h, w, o)  # (B, th, m, tw, m, O) -> (B, H, W, O)
@@ -285,19 +305,27 @@ def winograd_kernel_grad3x3(xp: jax.Array, dy: jax.Array, m: int) -> jax.Array:
     return jnp.einsum("ri,rqco,qj->ijco", gm, du, gm)
 
 
-def winograd_tile(batch: int, height: int, width: int, cin: int, cout: int) -> int:
+def winograd_tile(batch: int, height: int, width: int, cin: int, cout: int, planes_ready: bool = False) -> int:
     """The Winograd output tile (4) for a float32 3x3 'same' conv of a (batch, height, width,
     cin) image to cout channels on CPU, or 0 for XLA's direct conv (static shapes, so a pure
-    rule, like `kernel_grad_method`).
+    rule, like `kernel_grad_method`). ``planes_ready``: the kernel's Winograd planes were
+    transformed beforehand (`winograd_kernel_planes`, once per sampling run, see
+    `winograd_planes_tree`), so a call pays only the tile transforms and the products.
 
-    F(4x4, 3x3) where both channel counts are 128+ and the image has 4,096+ pixels per batch:
-    config c's levels 2 and 3 at batch 1 (measured forward of the whole network, 2-core AMD
-    EPYC, medians of 5: 1.81 -> 1.58 s and 1.83 -> 1.76 s in two runs; batch 4, where level 4
-    qualifies too: 7.57 -> 6.77 s). F(4, 3) on the 64-channel level 1 made the forward slower
-    (1.86 s); F(2, 3) on levels 2-4 gained less (1.74 s); a 512-channel 8x128 level at batch 1
-    spends more on the transformed kernel (36 x C x O) than it saves.
+    F(4x4, 3x3) where both channel counts are 128+ and the image has 4,096+ pixels per batch,
+    or 1,024+ pixels with the planes ready. Measured on a 2-core AMD EPYC (float32, jax 0.10.2):
+    * the whole forward, kernels transformed per call (medians of 5): config c's levels 2 and 3
+      at batch 1, 1.81 -> 1.58 s and 1.83 -> 1.76 s in two runs; batch 4 (level 4 qualifies
+      too): 7.57 -> 6.77 s. F(4, 3) on the 64-channel level 1 made it slower (1.86 s); F(2, 3)
+      on levels 2-4 gained less (1.74 s).
+    * per layer, ms XLA / Winograd / Winograd with the planes ready (medians of 9):
+      1x8x128 512->512: 29.5 / 94.5 / 17.3 (transforming 36 x C x O kernel planes per call
+      costs more than the conv saves); 1x8x128 256->512: 14.1 / 41.3 / 9.0; 1x16x256 256->256:
+      27.4 / 25.7 / 14.3; 1x16x256 512->256: 58.5 / 60.2 / 27.3; 1x32x512 128->128: 29.1 / 33.0
+      / 27.9; 1x64x1024 64->64: 33.3 / 53.3 / 51.2 (64 channels stay direct).
     """
-    if min(cin, cout) >= 128 and batch * height * width >= 4096 and height % 4 == 0 and width % 4 == 0:
+    pixels = 1024 if planes_ready else 4096
+    if min(cin, cout) >= 128 and batch * height * width >= pixels and height % 4 == 0 and width % 4 == 0:
         return 4
     return 0
 
@@ -414,13 +442,16 @@ def _conv_cpu_bwd(padding, tile, kernel_grad, residuals, dy):
 _conv_cpu.defvjp(_conv_cpu_fwd, _conv_cpu_bwd)
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bool) -> jax.Array:
+def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bool,
+           planes: jax.Array | None = None) -> jax.Array:
     """Stride-1 'same' conv, NHWC x HWIO (odd kernel sizes).
 
     Zeros along the height; circular (``circular=True``) or zeros along the width. A 1x1
     kernel is a plain matmul. On CPU, layers get the kernel gradient `kernel_grad_method` picks
     and, where `winograd_tile` says so, the Winograd forward (`_conv_cpu`); the result is the
-    same conv up to float32 rounding.
+    same conv up to float32 rounding. ``planes``: optional ``winograd_kernel_planes(kernel, 4)``
+    computed beforehand (sampling loops, `winograd_planes_tree`); used where `winograd_tile`
+    with ``planes_ready`` picks Winograd on CPU, ignored elsewhere (and on other backends).
     """
     kh, kw = kernel.shape[:2]
     if kh == 1 and kw == 1:
@@ -437,8 +468,16 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
         shape = (x.shape[0], out_h, out_w, kernel.shape[2], kernel.shape[3])
         float32_3x3 = (kh, kw) == (3, 3) and x.dtype == jnp.float32
         kernel_grad = kernel_grad_method(*shape, winograd=float32_3x3)
-        tile = winograd_tile(*shape) if float32_3x3 else 0
-        if kernel_grad != "xla" or tile:
+        ready = planes is not None and float32_3x3
+        if ready and planes.shape != (36,) + kernel.shape[2:]:
+            raise ValueError(f"conv2d: Winograd planes {planes.shape} do not belong to the kernel {kernel.shape} "
+                             "(expected winograd_kernel_planes(kernel, 4))")
+        tile = winograd_tile(*shape, planes_ready=ready) if float32_3x3 else 0
+        if ready and tile:
+            y = lax.platform_dependent(
+                x, kernel, planes, cpu=lambda x, k, p: winograd_conv3x3(_pad_hw(x, padding), None, 4, planes=p),
+                default=lambda x, k, p: _plain_conv(x, k, padding))
+        elif kernel_grad != "xla" or tile:
             y = _conv_cpu(x, kernel, padding, tile, kernel_grad)
         else:  # XLA's conv, and plain autodiff
             y = _plain_conv(x, kernel, padding)
@@ -534,8 +573,40 @@ def group_norm(x: jax.Array, num_groups: int, eps: float, bias: jax.Array | None
 
 
 # ----------------------------------------------------------------------------- modules
+WINOGRAD_COLLECTION = "winograd"
+
+
+def winograd_planes_tree(weights: dict, min_channels: int = 128) -> dict:
+    """F(4x4, 3x3) kernel planes of every 3x3 conv kernel with min(C, O) >= ``min_channels``, as a
+    Flax variable collection (`WINOGRAD_COLLECTION`) mirroring ``weights``:
+    ``{..., "res_0": {"conv1": {"planes": (36, C, O)}}}``.
+
+    Sampling applies the network to the same weights at every step; transforming the kernels
+    once, outside the loop, lets layers take Winograd where per-call transforms cost more than
+    they save (see `winograd_tile`). XLA does not hoist those transforms out of the scan by
+    itself. Memory: 4x those kernels (config c: 26.2 M of its 31.1 M weights, 420 MB of
+    planes). Layers the CPU rule does not pick, and every layer on other backends, leave their
+    planes unused (removed by XLA).
+    """
+    out = {}
+    for name, sub in weights.items():
+        if not isinstance(sub, dict):
+            continue
+        kernel = sub.get("kernel")
+        if name != "in_conv" and kernel is not None and kernel.ndim == 4 and kernel.shape[:2] == (3, 3) and (
+            min(kernel.shape[2:]) >= min_channels
+        ):
+            out[name] = {"planes": winograd_kernel_planes(jnp.asarray(kernel, jnp.float32), 4)}
+        else:
+            nested = winograd_planes_tree(sub, min_channels)
+            if nested:
+                out[name] = nested
+    return out
+
+
 class Conv(nn.Module):
-    """k x k conv with R2DM padding. Params: kernel (k,k,in,out), bias (out,)."""
+    """k x k conv with R2DM padding. Params: kernel (k,k,in,out), bias (out,); optionally the
+    kernel's Winograd planes in the `WINOGRAD_COLLECTION` collection (`winograd_planes_tree`)."""
 
     features: int
     kernel_size: int = 3
@@ -551,7 +622,8 @@ class Conv(nn.Module):
         init = nn.initializers.zeros if self.zero_init else torch_uniform_init(fan_in)
         kernel = self.param("kernel", init, (self.kernel_size, self.kernel_size, cin, self.features))
         bias = self.param("bias", init, (self.features,))
-        y = conv2d(x.astype(self.dtype), kernel.astype(self.dtype), None, self.circular)
+        planes = self.get_variable(WINOGRAD_COLLECTION, "planes") if self.has_variable(WINOGRAD_COLLECTION, "planes") else None
+        y = conv2d(x.astype(self.dtype), kernel.astype(self.dtype), None, self.circular, planes=planes)
         if defer_bias:
             return y, bias
         return y + bias.astype(self.dtype)

@@ -187,7 +187,7 @@ def test_a_perfect_denoiser_reconstructs_the_target(monkeypatch, prediction, pri
     mask = np.broadcast_to((np.arange(16) % 4 != 0)[None, :, None], (2, 16, 64)).astype(np.float32)
     clean = gt - np.asarray(column_fill(gt, mask, cfg.image)) if prior == "column_fill" else gt
 
-    def oracle(params_, coord_term, x, log_snr, *, prior=None):
+    def oracle(params_, coord_term, x, log_snr, *, prior=None, winograd_planes=None):
         alpha, sigma = diffusion.alpha_sigma(log_snr)
         a, s = diffusion.expand_to(alpha, x), diffusion.expand_to(sigma, x)
         eps = (x - a * clean) / s
@@ -270,7 +270,7 @@ def _oracle_at_the_bounds(monkeypatch, name, unconditional=False):
     params = init_params(dataclasses.replace(cfg, name=name), jax.random.key(0))
     clean = jnp.asarray(np.where(np.random.default_rng(1).uniform(size=(1, 16, 64, 2)) < 0.5, -1.0, 1.0), jnp.float32)
 
-    def oracle(params_, coord_term, x, log_snr, *, prior=None):
+    def oracle(params_, coord_term, x, log_snr, *, prior=None, winograd_planes=None):
         alpha, sigma = diffusion.alpha_sigma(log_snr)
         return (x - diffusion.expand_to(alpha, x) * clean) / diffusion.expand_to(sigma, x)
 
@@ -310,3 +310,26 @@ def test_repaint_final_clamp_and_r2dm_known_pixels(monkeypatch, clamp):
     assert 1e-4 < off < 5e-3
     gen = exact[:, np.arange(16) % 4 != 0]
     assert np.abs(gen).max() <= 1.0 if clamp else np.abs(gen).max() > 1.0
+
+
+def test_samplers_transform_the_wide_kernels_once_outside_the_loop():
+    """Both samplers hand the precomputed Winograd planes (`precompute_winograd_planes`) to every
+    network call: a one-level 128-channel model on 32x32 (1,024 pixels, Winograd only with the
+    planes ready) keeps no 3x3 conv of its residual blocks in the compiled program, only
+    in_conv's two and out_conv's (`tests/model/test_model.py` checks the network's values)."""
+    from lidarup_jax.model.config import Config, ImageSpec, ModelConfig
+
+    cfg = Config(name="wide", image=ImageSpec(height=32, width=32),
+                 model=ModelConfig(base_channels=128, channel_multipliers=(1,), num_res_blocks=1, attention_levels=(False,)))
+    params = init_params(cfg, jax.random.key(2))
+    dense = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (1, 32, 32, 2)), jnp.float32)
+    mask = jnp.asarray(np.arange(32) % 4 != 0, jnp.float32)[None, :, None] * jnp.ones((1, 32, 32))
+    keys = sampling.per_sample_keys(None, 1)
+    inpaint = jax.jit(lambda p, d, m, k: sampling.sample_inpaint(p, d, m, k, steps=2))
+    repaint = jax.jit(lambda p, d, m, k: sampling.sample_repaint(p, d, m, k, steps=2, resamples=2, jump=1))
+    for run in (inpaint, repaint):
+        hlo = run.lower(params, dense, mask, keys).compile().as_text()
+        assert hlo.count(" convolution(") == 3, hlo.count(" convolution(")
+    out = np.asarray(inpaint(params, dense, mask, keys))
+    assert np.isfinite(out).all()
+    np.testing.assert_array_equal(out[:, ::4], np.asarray(dense)[:, ::4])

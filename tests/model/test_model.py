@@ -14,6 +14,7 @@ from lidarup_jax.model.denoiser import (
     denoise_cached,
     init_params,
     precompute_coord_term,
+    precompute_winograd_planes,
     weight_shapes,
 )
 from lidarup_jax.model.params import ModelParams, count_parameters
@@ -144,6 +145,36 @@ def test_cached_coord_term_equals_denoise(small_live, jdenoise):
     assert term.shape == (1, 16, 64, 8)
     eps2 = jax.jit(denoise_cached)(small_live, term, x, lam)
     np.testing.assert_allclose(np.asarray(eps2), np.asarray(eps), atol=1e-6)
+
+
+# one 128-channel level on 32x32 = 1,024 pixels: Winograd only with the planes transformed beforehand
+WIDE = Config(
+    name="wide",
+    image=ImageSpec(height=32, width=32),
+    model=ModelConfig(base_channels=128, channel_multipliers=(1,), num_res_blocks=1, attention_levels=(False,)),
+)
+
+
+def test_winograd_planes_give_the_same_network():
+    """`denoise_cached` with the precomputed Winograd planes (what the samplers pass) gives the
+    network's output up to float32 rounding, takes Winograd on the wide 3x3 convs (no conv left
+    there in the lowered program) and gets no planes in bfloat16 compute."""
+    params = _perturbed(init_params(WIDE, jax.random.key(1)))
+    planes = jax.jit(precompute_winograd_planes)(params)
+    assert sorted(jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(planes)[0]) == [
+        f"['{blk}']['res_0']['{conv}']['planes']" for blk in ("down_0", "up_0") for conv in ("conv1", "conv2")]
+    x, lam = _inputs(WIDE, batch=1)
+    term = precompute_coord_term(params)
+    plain = jax.jit(denoise_cached)
+    fast = jax.jit(lambda p, t, x, l, w: denoise_cached(p, t, x, l, winograd_planes=w))
+    want = np.asarray(plain(params, term, x, lam))
+    assert float(np.std(want)) > 0
+    np.testing.assert_allclose(np.asarray(fast(params, term, x, lam, planes)), want, rtol=0, atol=3e-5 * np.abs(want).max())
+    convs = [fn.lower(*args).as_text().count("stablehlo.convolution") for fn, args in
+             ((plain, (params, term, x, lam)), (fast, (params, term, x, lam, planes)))]
+    assert convs[0] - convs[1] == 4, convs
+    bf16 = dataclasses.replace(WIDE, model=dataclasses.replace(WIDE.model, compute_dtype="bfloat16"))
+    assert precompute_winograd_planes(params.replace(config=bf16)) == {}
 
 
 def test_width_roll_equivariance(small_live, jdenoise):

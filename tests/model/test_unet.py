@@ -367,3 +367,57 @@ def test_time_embedding_width():
     assert p["time_mlp_in"]["kernel"].shape == (8, 24) and p["time_mlp_out"]["kernel"].shape == (24, 24)
     assert p["down_0"]["res_0"]["adagn"]["kernel"].shape == (24, 16)
     assert MICRO.time_embedding_channels == 32  # R2DM's default: 4 * base_channels
+
+
+def test_winograd_kernel_planes_are_g_k_gt():
+    """The F(4, 3) planes are G k G^T per (C, O) pair, in row-major (r, q) plane order; a
+    conv with them given is the conv that transforms the kernel itself."""
+    k = RNG.normal(size=(3, 3, 5, 7))
+    g = unet._WINOGRAD[4][1]
+    want = np.einsum("ri,ijco,qj->rqco", g, k, g).reshape(36, 5, 7)
+    got = np.asarray(unet.winograd_kernel_planes(jnp.asarray(k, jnp.float32), 4))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6 * np.abs(want).max())
+    xp = jnp.asarray(RNG.normal(size=(2, 8 + 2, 12 + 2, 5)), jnp.float32)
+    kf = jnp.asarray(k, jnp.float32)
+    with_planes = unet.winograd_conv3x3(xp, None, 4, planes=unet.winograd_kernel_planes(kf, 4))
+    np.testing.assert_allclose(np.asarray(with_planes), np.asarray(unet.winograd_conv3x3(xp, kf, 4)), rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="planes"):
+        unet.winograd_conv3x3(xp, None, 4, planes=jnp.zeros((36, 4, 7)))
+    with pytest.raises(ValueError, match="3x3"):
+        unet.winograd_kernel_planes(jnp.zeros((1, 1, 5, 7)), 4)
+
+
+def test_winograd_planes_tree_mirrors_the_wide_3x3_kernels():
+    """The planes collection has a (36, C, O) leaf for exactly the 3x3 kernels with 128+
+    channels on both sides, at their module paths; in_conv, narrow, 1x1 and dense layers get none."""
+    w = {"in_conv": {"kernel": jnp.zeros((3, 3, 130, 128)), "bias": jnp.zeros(128)},
+         "down_1": {"res_0": {"conv1": {"kernel": jnp.ones((3, 3, 128, 256)), "bias": jnp.zeros(256)},
+                              "conv2": {"kernel": jnp.zeros((3, 3, 64, 256)), "bias": jnp.zeros(256)},
+                              "skip": {"kernel": jnp.zeros((1, 1, 128, 256)), "bias": jnp.zeros(256)},
+                              "adagn": {"kernel": jnp.zeros((512, 512)), "bias": jnp.zeros(512)}}}}
+    tree = unet.winograd_planes_tree(w)
+    assert jax.tree_util.tree_structure(tree) == jax.tree_util.tree_structure({"down_1": {"res_0": {"conv1": {"planes": 0}}}})
+    planes = np.asarray(tree["down_1"]["res_0"]["conv1"]["planes"])
+    assert planes.shape == (36, 128, 256)
+    np.testing.assert_allclose(planes, np.asarray(unet.winograd_kernel_planes(jnp.ones((3, 3, 128, 256)), 4)))
+    assert unet.winograd_planes_tree(w, min_channels=512) == {}
+
+
+def test_conv2d_with_ready_planes_takes_winograd_on_smaller_images():
+    """With the planes given, conv2d takes Winograd on 1,024+ pixels (without them, 4,096+),
+    equals the plain conv, keeps XLA's conv for bfloat16 and refuses planes of another kernel."""
+    tile = unet.winograd_tile
+    assert tile(1, 8, 128, 512, 512, planes_ready=True) == 4 and tile(1, 8, 128, 512, 512) == 0
+    assert tile(1, 8, 64, 512, 512, planes_ready=True) == 0 and tile(1, 8, 128, 64, 64, planes_ready=True) == 0
+    x = jnp.asarray(RNG.normal(size=(1, 8, 128, 128)), jnp.float32)
+    k = jnp.asarray(RNG.normal(size=(3, 3, 128, 128)) / 30, jnp.float32)
+    planes = unet.winograd_kernel_planes(k, 4)
+    with_planes = jax.jit(lambda x, k, p: unet.conv2d(x, k, None, True, planes=p))
+    assert "convolution" not in with_planes.lower(x, k, planes).as_text()
+    assert "convolution" in jax.jit(lambda x, k: unet.conv2d(x, k, None, True)).lower(x, k).as_text()
+    want = np_conv(np.asarray(x, np.float64), np.asarray(k, np.float64), 0.0, True)
+    np.testing.assert_allclose(np.asarray(with_planes(x, k, planes)), want, rtol=0, atol=2e-5 * np.abs(want).max())
+    bf16 = jax.jit(lambda x, k, p: unet.conv2d(x, k, None, True, planes=p))
+    assert "convolution" in bf16.lower(x.astype(jnp.bfloat16), k.astype(jnp.bfloat16), planes).as_text()
+    with pytest.raises(ValueError, match="do not belong"):
+        unet.conv2d(x, k, None, True, planes=planes[:, :64])
