@@ -56,10 +56,11 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
   took the config-c training step at batch 1 from 14.3-15.5 s to 7.9-8.1 s, Winograd then
   from 10.6-11.6 s to 8.2-8.9 s on a slower day (2-core AMD EPYC, the same loss). The input
   gradient is always XLA's; accelerators keep XLA's for both.
-* On CPU, undifferentiated float32 3x3 convs with 128+ channels on 4,096+ pixels run as
+* On CPU, float32 3x3 convs with 128+ channels on 4,096+ pixels run as
   Winograd F(4x4, 3x3) (`winograd_tile`, `winograd_conv3x3`): 2.25 instead of 9 multiply-adds
   per output and channel pair, for ~1e-5 relative rounding; config c's forward at batch 1
-  1.81-1.83 s -> 1.58-1.76 s. Training keeps the direct conv (no gain there, slower compile).
+  1.81-1.83 s -> 1.58-1.76 s. Training takes the same forward (config c's step 7.07 -> 6.42 s,
+  compile 38 -> 51 s, once the kernel transform became one matmul, `winograd_kernel_planes`).
   The samplers transform those kernels into Winograd planes once per run, outside the scan
   (`winograd_planes_tree`; XLA does not hoist the transforms itself), and then also take
   Winograd on 1,024+ pixels (config c's 8x128 level at batch 1): 8-step sampling 11.2 -> 10.5 s.
@@ -376,11 +377,10 @@ def _pad_hw(x, padding):
 
 
 def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, kernel_grad: str) -> jax.Array:
-    """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`:
-    undifferentiated (sampling), by Winograd F(tile, 3) where ``tile`` > 0 (on CPU only;
-    `lax.platform_dependent` picks at lowering, other backends keep XLA's conv); differentiated
-    (training), XLA's conv forward and the kernel gradient by ``kernel_grad``
-    (`kernel_grad_method`)."""
+    """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`: by
+    Winograd F(tile, 3) where ``tile`` > 0 (on CPU only; `lax.platform_dependent` picks at
+    lowering, other backends keep XLA's conv), differentiated or not; under differentiation,
+    XLA's input gradient and the kernel gradient by ``kernel_grad`` (`kernel_grad_method`)."""
     if not tile:
         return _plain_conv(x, kernel, padding)
     return lax.platform_dependent(x, kernel, cpu=lambda x, k: winograd_conv3x3(_pad_hw(x, padding), k, tile),
@@ -391,10 +391,13 @@ _conv_cpu = jax.custom_vjp(_conv_cpu, nondiff_argnums=(2, 3, 4))
 
 
 def _conv_cpu_fwd(x, kernel, padding, tile, kernel_grad):
-    """The forward under differentiation: XLA's conv. Winograd here left config c's training
-    step where it was (9.93 / 9.72 s without, 10.04 s with, batch 1, 2-core AMD EPYC) and
-    made its compile slower (42-48 s against 63 s), so training keeps the direct conv."""
-    return _plain_conv(x, kernel, padding), (x, kernel)
+    """The forward under differentiation: the same conv as undifferentiated, so Winograd where
+    ``tile`` > 0. Config c's training step at batch 1 (2-core AMD EPYC, one process, alternated,
+    medians of 5): 7.07 s with XLA's conv here, 6.42 s with Winograd; compile 38 -> 51 s; the
+    same losses to 5 digits. (With the kernel planes still transformed by an einsum, it gained
+    nothing: 9.93 / 9.72 s against 10.04 s.) The input gradient by Winograd too (dy against the
+    flipped kernel) gained 1 % (5.87 -> 5.82 s) for another 19 s of compile, so it stays XLA's."""
+    return _conv_cpu.fun(x, kernel, padding, tile, kernel_grad), (x, kernel)
 
 
 def _kernel_grad_by_taps(x, dy, kernel, padding):

@@ -223,9 +223,9 @@ def test_winograd_conv3x3_is_the_valid_correlation(m, tol):
 
 
 def test_winograd_is_chosen_by_shape_and_keeps_conv2d_and_its_gradients():
-    """conv2d takes Winograd F(4, 3) on CPU for undifferentiated float32 convs with 128+
-    channels on 4,096+ pixels (and divisible sizes) and XLA's conv elsewhere (bfloat16 and
-    under differentiation included); the result and both gradients stay those of the plain conv."""
+    """conv2d takes Winograd F(4, 3) on CPU for float32 convs with 128+ channels on 4,096+
+    pixels (and divisible sizes), differentiated or not, and XLA's conv elsewhere (bfloat16
+    included); the result and both gradients stay those of the plain conv."""
     tile = unet.winograd_tile
     assert tile(1, 32, 512, 128, 128) == 4 and tile(1, 16, 256, 256, 256) == 4 and tile(4, 8, 128, 512, 512) == 4
     assert tile(1, 64, 1024, 64, 64) == 0 and tile(1, 8, 128, 512, 512) == 0 and tile(1, 32, 510, 128, 128) == 0
@@ -244,7 +244,9 @@ def test_winograd_is_chosen_by_shape_and_keeps_conv2d_and_its_gradients():
     want = np.asarray(plain(x, k))
     np.testing.assert_allclose(np.asarray(forward(x, k)), want, rtol=0, atol=2e-5 * np.abs(want).max())
     primal, vjp = jax.vjp(lambda a, b: unet.conv2d(a, b, None, True), x, k)
-    np.testing.assert_array_equal(np.asarray(primal), np.asarray(jax.jit(plain)(x, k)))  # training: XLA's conv
+    np.testing.assert_array_equal(np.asarray(primal), np.asarray(forward(x, k)))  # training: the same Winograd forward
+    grads = jax.jit(lambda x, k, dy: jax.vjp(lambda a, b: unet.conv2d(a, b, None, True), x, k)[1](dy))
+    assert grads.lower(x, k, dy).as_text().count("stablehlo.convolution") == 1  # only XLA's input gradient
     ours = jax.jit(lambda x, k: jax.vjp(lambda a, b: unet.conv2d(a, b, None, True), x, k)[1](dy))(x, k)
     for got, ref in zip(ours, jax.vjp(plain, x, k)[1](dy)):
         ref = np.asarray(ref)
