@@ -59,7 +59,7 @@ Performance notes (XLA CPU, which lowers convs, dots and reductions to YNNPACK f
 * On CPU, float32 3x3 convs with 128+ channels on 4,096+ pixels run as
   Winograd F(4x4, 3x3) (`winograd_tile`, `winograd_conv3x3`): 2.25 instead of 9 multiply-adds
   per output and channel pair, for ~1e-5 relative rounding; config c's forward at batch 1
-  1.81-1.83 s -> 1.58-1.76 s. Training takes the same forward (config c's step 7.07 -> 6.42 s,
+  1.81-1.83 s -> 1.58-1.76 s. Training takes the same forward (config c's step ~8 % faster,
   compile 38 -> 51 s, once the kernel transform became one matmul, `winograd_kernel_planes`).
   The samplers transform those kernels into Winograd planes once per run, outside the scan
   (`winograd_planes_tree`; XLA does not hoist the transforms itself), and then also take
@@ -393,10 +393,11 @@ _conv_cpu = jax.custom_vjp(_conv_cpu, nondiff_argnums=(2, 3, 4))
 def _conv_cpu_fwd(x, kernel, padding, tile, kernel_grad):
     """The forward under differentiation: the same conv as undifferentiated, so Winograd where
     ``tile`` > 0. Config c's training step at batch 1 (2-core AMD EPYC, one process, alternated,
-    medians of 5): 7.07 s with XLA's conv here, 6.42 s with Winograd; compile 38 -> 51 s; the
-    same losses to 5 digits. (With the kernel planes still transformed by an einsum, it gained
-    nothing: 9.93 / 9.72 s against 10.04 s.) The input gradient by Winograd too (dy against the
-    flipped kernel) gained 1 % (5.87 -> 5.82 s) for another 19 s of compile, so it stays XLA's."""
+    medians of 5): 7.07 s with XLA's conv here, 6.42 s with Winograd here and for the input
+    gradient; in a second pair, 5.87 s with Winograd here only and 5.82 s with both, so the
+    input gradient stays XLA's (1 % for another 19 s of compile). Compile 38 -> 51 s; the same
+    losses to 5 digits. (With the kernel planes still transformed by an einsum, Winograd here
+    gained nothing: 9.93 / 9.72 s against 10.04 s.)"""
     return _conv_cpu.fun(x, kernel, padding, tile, kernel_grad), (x, kernel)
 
 
