@@ -95,6 +95,7 @@ __all__ = [
     "conv2d",
     "group_norm",
     "group_norm_stats",
+    "winograd_kernel_planes",
     "winograd_planes_tree",
     "WINOGRAD_COLLECTION",
 ]
@@ -224,7 +225,7 @@ def winograd_kernel_planes(kernel: jax.Array, m: int) -> jax.Array:
     n = m + 2
     g = _WINOGRAD[m][1]
     # one (n^2 x 9) matmul on the kernel as (9, C * O): no transposes of the (large) kernel, which an
-    # einsum over both kernel axes costs (512 x 512 channels: 61 ms against ~5 ms, 2-core AMD EPYC)
+    # einsum over both kernel axes costs (512 x 512 channels: 70.7 ms against 11.2, 2-core AMD EPYC)
     planes = jnp.matmul(jnp.asarray(np.kron(g, g), kernel.dtype), kernel.reshape(9, -1), precision=lax.Precision.HIGHEST)
     return planes.reshape(n * n, kernel.shape[2], kernel.shape[3])
 
@@ -319,11 +320,13 @@ def winograd_tile(batch: int, height: int, width: int, cin: int, cout: int, plan
       at batch 1, 1.81 -> 1.58 s and 1.83 -> 1.76 s in two runs; batch 4 (level 4 qualifies
       too): 7.57 -> 6.77 s. F(4, 3) on the 64-channel level 1 made it slower (1.86 s); F(2, 3)
       on levels 2-4 gained less (1.74 s).
-    * per layer, ms XLA / Winograd / Winograd with the planes ready (medians of 9):
-      1x8x128 512->512: 29.5 / 94.5 / 17.3 (transforming 36 x C x O kernel planes per call
-      costs more than the conv saves); 1x8x128 256->512: 14.1 / 41.3 / 9.0; 1x16x256 256->256:
-      27.4 / 25.7 / 14.3; 1x16x256 512->256: 58.5 / 60.2 / 27.3; 1x32x512 128->128: 29.1 / 33.0
-      / 27.9; 1x64x1024 64->64: 33.3 / 53.3 / 51.2 (64 channels stay direct).
+    * per layer, ms XLA / Winograd transforming the kernel per call / Winograd with the planes
+      ready (medians of 9), with the kernel transform as an einsum: 1x8x128 512->512: 29.5 /
+      94.5 / 17.3; 1x8x128 256->512: 14.1 / 41.3 / 9.0; 1x16x256 256->256: 27.4 / 25.7 / 14.3;
+      1x16x256 512->256: 58.5 / 60.2 / 27.3; 1x32x512 128->128: 29.1 / 33.0 / 27.9; 1x64x1024
+      64->64: 33.3 / 53.3 / 51.2 (64 channels stay direct). With the transform as one matmul
+      (`winograd_kernel_planes`), in a later run: 1x8x128 512->512 31.2 / 28.9 / 16.3 (the
+      per-call rule still leaves 1,024 pixels to XLA); 1x16x256 256->256 29.6 / 15.3 / 14.2.
     """
     pixels = 1024 if planes_ready else 4096
     if min(cin, cout) >= 128 and batch * height * width >= pixels and height % 4 == 0 and width % 4 == 0:
@@ -376,7 +379,7 @@ def _pad_hw(x, padding):
     return jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
 
 
-def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, kernel_grad: str) -> jax.Array:
+def _conv_cpu_primal(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, kernel_grad: str) -> jax.Array:
     """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`: by
     Winograd F(tile, 3) where ``tile`` > 0 (on CPU only; `lax.platform_dependent` picks at
     lowering, other backends keep XLA's conv), differentiated or not; under differentiation,
@@ -387,7 +390,7 @@ def _conv_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, kernel
                                   default=lambda x, k: _plain_conv(x, k, padding))
 
 
-_conv_cpu = jax.custom_vjp(_conv_cpu, nondiff_argnums=(2, 3, 4))
+_conv_cpu = jax.custom_vjp(_conv_cpu_primal, nondiff_argnums=(2, 3, 4))
 
 
 def _conv_cpu_fwd(x, kernel, padding, tile, kernel_grad):
@@ -398,7 +401,7 @@ def _conv_cpu_fwd(x, kernel, padding, tile, kernel_grad):
     input gradient stays XLA's (1 % for another 19 s of compile). Compile 38 -> 51 s; the same
     losses to 5 digits. (With the kernel planes still transformed by an einsum, Winograd here
     gained nothing: 9.93 / 9.72 s against 10.04 s.)"""
-    return _conv_cpu.fun(x, kernel, padding, tile, kernel_grad), (x, kernel)
+    return _conv_cpu_primal(x, kernel, padding, tile, kernel_grad), (x, kernel)
 
 
 def _kernel_grad_by_taps(x, dy, kernel, padding):
