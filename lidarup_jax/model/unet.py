@@ -217,16 +217,22 @@ def _winograd_tile_slices(xp: jax.Array, m: int) -> list:
             for i in range(n) for j in range(n)]
 
 
+def _kernel_transform(m: int) -> np.ndarray:
+    """kron(G, G), ((m + 2)^2, 9): G k G^T of every (C, O) pair as one matmul on the kernel viewed
+    as (9, C * O), and its transpose G^T dU G back. No transposes of the (large) kernel, which an
+    einsum over both kernel axes costs (2-core AMD EPYC: planes of 512 x 512 channels 70.7 ms
+    against 11.2; the kernel gradient's G^T dU G 23.5 ms against 2.5)."""
+    g = _WINOGRAD[m][1]
+    return np.kron(g, g)
+
+
 def winograd_kernel_planes(kernel: jax.Array, m: int) -> jax.Array:
     """The Winograd-domain kernel G k G^T of F(m x m, 3 x 3): (3, 3, C, O) HWIO -> ((m + 2)^2, C, O),
     planes in row-major (r, q) order; what `winograd_conv3x3` multiplies the input tiles by."""
     if kernel.shape[:2] != (3, 3):
         raise ValueError(f"winograd_kernel_planes: needs a 3x3 kernel; got {kernel.shape}")
     n = m + 2
-    g = _WINOGRAD[m][1]
-    # one (n^2 x 9) matmul on the kernel as (9, C * O): no transposes of the (large) kernel, which an
-    # einsum over both kernel axes costs (512 x 512 channels: 70.7 ms against 11.2, 2-core AMD EPYC)
-    planes = jnp.matmul(jnp.asarray(np.kron(g, g), kernel.dtype), kernel.reshape(9, -1), precision=lax.Precision.HIGHEST)
+    planes = jnp.matmul(jnp.asarray(_kernel_transform(m), kernel.dtype), kernel.reshape(9, -1), precision=lax.Precision.HIGHEST)
     return planes.reshape(n * n, kernel.shape[2], kernel.shape[3])
 
 
@@ -289,7 +295,7 @@ def winograd_kernel_grad3x3(xp: jax.Array, dy: jax.Array, m: int) -> jax.Array:
     adds per (C, O) pair instead of the 9 of one matmul per tap, on 2.25x copies of x and dy
     instead of 9 shifted copies of x.
     """
-    bt, g, at = _WINOGRAD[m]
+    bt, _, at = _WINOGRAD[m]
     n = m + 2
     b, h, w, o = dy.shape
     c = xp.shape[-1]
@@ -302,9 +308,9 @@ def winograd_kernel_grad3x3(xp: jax.Array, dy: jax.Array, m: int) -> jax.Array:
                         preferred_element_type=f32).reshape(n * n, num_tiles, c)
     dy_tiles = dy.reshape(b, h // m, m, w // m, m, o).transpose(2, 4, 0, 1, 3, 5).reshape(m * m, num_tiles * o)
     dm = jnp.matmul(jnp.asarray(np.kron(at, at).T, dy.dtype), dy_tiles, preferred_element_type=f32).reshape(n * n, num_tiles, o)
-    du = lax.dot_general(planes, dm, (((1,), (1,)), ((0,), (0,))), preferred_element_type=f32).reshape(n, n, c, o)
-    gm = jnp.asarray(g, f32)
-    return jnp.einsum("ri,rqco,qj->ijco", gm, du, gm)
+    du = lax.dot_general(planes, dm, (((1,), (1,)), ((0,), (0,))), preferred_element_type=f32)  # (n^2, C, O)
+    dk = jnp.matmul(jnp.asarray(_kernel_transform(m).T, f32), du.reshape(n * n, c * o), precision=lax.Precision.HIGHEST)
+    return dk.reshape(3, 3, c, o)
 
 
 def winograd_tile(batch: int, height: int, width: int, cin: int, cout: int, planes_ready: bool = False) -> int:
@@ -379,6 +385,14 @@ def _pad_hw(x, padding):
     return jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
 
 
+def _winograd_on_cpu(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, planes: jax.Array | None = None) -> jax.Array:
+    """Winograd F(tile, 3) on CPU (from ``planes`` when given), XLA's conv on other backends
+    (`lax.platform_dependent` picks at lowering)."""
+    return lax.platform_dependent(
+        x, kernel, planes, cpu=lambda x, k, p: winograd_conv3x3(_pad_hw(x, padding), k, tile, planes=p),
+        default=lambda x, k, p: _plain_conv(x, k, padding))
+
+
 def _conv_cpu_primal(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int, kernel_grad: str) -> jax.Array:
     """Stride-1 conv (NHWC x HWIO, explicit ``padding``) with the CPU choices of `conv2d`: by
     Winograd F(tile, 3) where ``tile`` > 0 (on CPU only; `lax.platform_dependent` picks at
@@ -386,8 +400,7 @@ def _conv_cpu_primal(x: jax.Array, kernel: jax.Array, padding: tuple, tile: int,
     XLA's input gradient and the kernel gradient by ``kernel_grad`` (`kernel_grad_method`)."""
     if not tile:
         return _plain_conv(x, kernel, padding)
-    return lax.platform_dependent(x, kernel, cpu=lambda x, k: winograd_conv3x3(_pad_hw(x, padding), k, tile),
-                                  default=lambda x, k: _plain_conv(x, k, padding))
+    return _winograd_on_cpu(x, kernel, padding, tile)
 
 
 _conv_cpu = jax.custom_vjp(_conv_cpu_primal, nondiff_argnums=(2, 3, 4))
@@ -480,10 +493,8 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, circular: bo
             raise ValueError(f"conv2d: Winograd planes {planes.shape} do not belong to the kernel {kernel.shape} "
                              "(expected winograd_kernel_planes(kernel, 4))")
         tile = winograd_tile(*shape, planes_ready=ready) if float32_3x3 else 0
-        if ready and tile:
-            y = lax.platform_dependent(
-                x, kernel, planes, cpu=lambda x, k, p: winograd_conv3x3(_pad_hw(x, padding), None, 4, planes=p),
-                default=lambda x, k, p: _plain_conv(x, k, padding))
+        if ready and tile:  # plain autodiff: the planes are a function of the kernel computed outside
+            y = _winograd_on_cpu(x, kernel, padding, tile, planes)
         elif kernel_grad != "xla" or tile:
             y = _conv_cpu(x, kernel, padding, tile, kernel_grad)
         else:  # XLA's conv, and plain autodiff
