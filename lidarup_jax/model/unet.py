@@ -486,6 +486,31 @@ def _input_grad_by_winograd(dy, kernel, padding, x_shape, tile):
     return winograd_conv3x3(dyp, flipped, tile)[:, :h, :w, :]
 
 
+def materialized_on_cpu(x: jax.Array) -> jax.Array:
+    """``x``, computed once into a buffer of its own before its consumers read it, on CPU; the
+    identity on other backends (`lax.platform_dependent`) and for empty arrays.
+
+    XLA CPU fuses cheap elementwise producers into every consumer that can take them, so a
+    value read by several fusions is recomputed in each from everything it is summed from.
+    Training's cotangents are such values: a conv's dy feeds its input gradient, its kernel
+    gradient and its bias gradient, and the gradient of a ResBlock's output flows on through
+    the skip path into the next block's. Left to XLA, one config c level-1 kernel gradient's dy
+    operand recomputed the residual gradient chain of its whole level from 31 arrays (47 ms,
+    against about 3 ms to read one). A conditional is a fusion boundary: this is a `lax.cond`
+    on a runtime predicate (x's first element equals itself; false only for NaN) whose two
+    branches both return ``x`` (one as ``x * 1.0``), so the value is the same either way. `lax.optimization_barrier`
+    does not do this: XLA CPU drops it before fusion."""
+    if x.size == 0:
+        return x
+
+    def on_cpu(a):
+        first = a[(0,) * a.ndim]
+        # both branches return a; JAX prunes a cond whose branches all forward their operand, hence * 1.0
+        return lax.cond(first == first, lambda v: v, lambda v: v * 1.0, a)
+
+    return lax.platform_dependent(x, cpu=on_cpu, default=lambda a: a)
+
+
 _KERNEL_GRADS = {"taps": _kernel_grad_by_taps, "winograd": _kernel_grad_by_winograd}
 
 
@@ -493,8 +518,10 @@ def _conv_cpu_bwd(padding, tile, kernel_grad, residuals, dy):
     """Input gradient: by Winograd (`_input_grad_by_winograd`) on CPU where the forward takes it
     (``tile`` > 0), else XLA's own transpose of the conv (as fast as XLA's forward conv on CPU).
     Kernel gradient: ``kernel_grad`` ("taps", "winograd") on CPU and XLA's elsewhere
-    (`lax.platform_dependent` picks at lowering); "xla", XLA's everywhere."""
+    (`lax.platform_dependent` picks at lowering); "xla", XLA's everywhere. dy is
+    `materialized_on_cpu` first, so the three gradients read it rather than each recomputing it."""
     x, kernel = residuals
+    dy = materialized_on_cpu(dy)
     if tile:
         dx = lax.platform_dependent(x, dy, kernel, cpu=lambda x_, d, k: _input_grad_by_winograd(d, k, padding, x_.shape, tile),
                                     default=lambda *a: _input_grad_by_xla(*a, padding))
@@ -763,7 +790,7 @@ class ResBlock(nn.Module):
         h = Conv(self.features, 3, zero_init=True, circular=cfg.circular_padding, dtype=dt, name="conv2")(h)
         if x.shape[-1] != self.features:
             x = Conv(self.features, 1, circular=cfg.circular_padding, dtype=dt, name="skip")(x)
-        return _materialize((x.astype(dt) + h) * RESIDUAL_SCALE)
+        return _cotangent_materialized((x.astype(dt) + h) * RESIDUAL_SCALE)
 
 
 class SelfAttention(nn.Module):
@@ -845,12 +872,15 @@ class Block(nn.Module):
         return h
 
 
-def _materialize(x: jax.Array) -> jax.Array:
-    """Compute ``x`` once, in one fused pass, before its consumers.
+@jax.custom_vjp
+def _cotangent_materialized(x: jax.Array) -> jax.Array:
+    """The identity, whose cotangent is `materialized_on_cpu`: on a ResBlock's output, the gradient
+    flowing back into the block (and on through its skip path) is computed once, not once per
+    consumer."""
+    return x
 
-    Without the barrier XLA CPU splits ``(a + b) * c`` feeding both a YNN reduction and an
-    elementwise consumer into two full passes (the sum, then a scaled copy)."""
-    return lax.optimization_barrier(x)
+
+_cotangent_materialized.defvjp(lambda x: (x, None), lambda _, g: (materialized_on_cpu(g),))
 
 
 def _dtype(cfg: ModelConfig):

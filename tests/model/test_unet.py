@@ -239,6 +239,33 @@ def test_kernel_gradients_read_dy_in_its_own_layout():
     assert _dot_forms_reading(lambda dy: dy.reshape(2, 8, 16, 4, 8).transpose(0, 2, 1, 3, 4), (dy,), 0) == [("transpose",)]
 
 
+def test_materialized_on_cpu_is_the_identity_behind_a_fusion_boundary():
+    """`materialized_on_cpu` returns its input bit for bit (a NaN first element, the other branch,
+    and empty arrays included), as one conditional in the compiled CPU program and as nothing on
+    GPUs; conv2d's gradients and a ResBlock's input gradient materialise their cotangents that
+    way (config c's training step: 4.65 -> 4.32 s)."""
+    x = jnp.asarray(RNG.normal(size=(2, 4, 8, 3)), jnp.float32)
+    ident = jax.jit(unet.materialized_on_cpu)
+    np.testing.assert_array_equal(np.asarray(ident(x)), np.asarray(x))
+    nan_first = x.at[0, 0, 0, 0].set(jnp.nan)
+    np.testing.assert_array_equal(np.asarray(ident(nan_first)), np.asarray(nan_first))
+    assert ident(jnp.zeros((0, 3))).shape == (0, 3)
+    two_readers = jax.jit(lambda a: (lambda m: (m.sum(), m * 2.0))(unet.materialized_on_cpu(a * a + a)))
+    assert two_readers.lower(x).compile().as_text().count(" conditional(") == 1
+    assert "compare" not in two_readers.trace(x).lower(lowering_platforms=("cuda",)).as_text()  # no runtime predicate
+
+    xc = jnp.asarray(RNG.normal(size=(1, 8, 256, 32)), jnp.float32)  # the tap-matmul kernel gradient
+    kc = jnp.asarray(RNG.normal(size=(3, 3, 32, 32)), jnp.float32)
+    conv_grads = jax.jit(lambda x, k, dy: jax.vjp(lambda a, b: unet.conv2d(a, b, None, True), x, k)[1](dy))
+    assert " conditional(" in conv_grads.lower(xc, kc, xc).compile().as_text()  # dy, once for dx and the kernel gradient
+
+    block = unet.ResBlock(32, MICRO)
+    temb = jnp.zeros((1, MICRO.time_embedding_channels))
+    v = block.init(jax.random.key(0), xc, temb)
+    grad_in = jax.jit(lambda v, h: jax.grad(lambda h: jnp.sum(block.apply(v, h, temb) ** 2))(h))
+    assert grad_in.lower(v, xc).compile().as_text().count(" conditional(") == 3  # the block's output cotangent, both convs' dy
+
+
 def test_kernel_gradient_by_taps_matches_xla():
     """`_kernel_grad_by_taps` is XLA's kernel gradient, for a non-square kernel and asymmetric
     padding too."""
