@@ -22,7 +22,7 @@ to the config and picks the data source; the loop is `lidarup_jax.fitting.fit.fi
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # before the heavy imports: the process may restart with huge pages on
+if __name__ == "__main__":  # before the heavy imports: the process may restart with glibc allocator tunables (huge_pages.py)
     from lidarup_jax.huge_pages import reexec_with_huge_pages
 
     reexec_with_huge_pages()

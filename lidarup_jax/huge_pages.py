@@ -1,25 +1,36 @@
-"""Transparent huge pages for XLA's per-call scratch memory (Linux with glibc), set at start-up.
+"""glibc allocator settings for XLA's per-call scratch memory (Linux with glibc), set at start-up.
 
-XLA CPU allocates each call's temporary buffer afresh: 5.25 GB for config c's training step at
-batch 1. glibc serves any block over 32 MB with its own ``mmap`` and unmaps it when it is freed,
-so every step touches 1.3 million new 4 KiB pages. On a 2-core AMD EPYC KVM guest the kernel
-spent 3.3-5.9 s of CPU time per step faulting them in. glibc's ``glibc.malloc.hugetlb=1``
-tunable marks those blocks for transparent huge pages (``madvise``), which cut the faults to about
-6,000 and the kernel time to 1.5-2.9 s. The step, timed alone in alternating runs, went from a
-median of 15.35 s to 12.95 s (`benchmarks/RESULTS.md`). A tunable is read only when a process
-starts. So the entry points that run long jitted loops (`experiments.train`,
-`benchmarks.speed`, `benchmarks.time_to_quality`) call `reexec_with_huge_pages` first thing. It re-executes the same
-command line with the tunable added, once, and only where it can help:
+XLA CPU allocates each call's temporary buffer afresh: 2.4 GB for config c's training step at
+batch 1, 0.5 GB for an 8-step sample. By default glibc serves any block over 32 MB with its own
+``mmap`` and unmaps it when it is freed, so every call faults in fresh pages, which costs kernel
+time in each step. Two groups of glibc tunables fix that; they are read only when a process starts:
 
-  * Linux with glibc 2.35 or newer (older glibc has no such tunable);
-  * the kernel's THP mode is ``madvise`` (with ``always`` every mapping already gets huge pages;
-    with ``never`` none can);
-  * ``GLIBC_TUNABLES`` does not already set ``glibc.malloc.hugetlb``;
-  * ``LIDARUP_HUGE_PAGES`` is not ``0`` (the opt-out).
+  * **huge pages**, ``glibc.malloc.hugetlb=1`` (glibc 2.35+, the kernel's THP mode at
+    ``madvise``): the heap and mmapped blocks are marked for transparent huge pages, 512 times
+    fewer faults. On a 2-core AMD EPYC KVM guest the step went from 15.35 s to 12.95 s
+    (`benchmarks/RESULTS.md`, 2026-12-22).
+  * **a retained heap**, ``glibc.malloc.arena_max=1``, ``glibc.malloc.mmap_max=0`` and
+    ``glibc.malloc.trim_threshold`` at 64 GiB (glibc 2.26+): every block comes from the main
+    (``brk``) heap and freed memory stays mapped, so the next call reuses pages that are already
+    there: no faults at all once warm. With huge pages alone, the kernel still zeroed and
+    compacted fresh huge pages for each step; after other work had fragmented memory (a PyTorch
+    step run beside ours) that rose from 0.3 s to 1.5-3.1 s of kernel time per step. The cost:
+    the process keeps its peak heap until it exits, and all threads share one arena (XLA
+    allocates few, large blocks). ``arena_max=1`` is what makes it work: glibc's other arenas
+    map their own heaps even with ``mmap_max=0``.
 
-Results do not change: only how the kernel backs the memory does. Library code never re-executes
-anything; a program that embeds lidarup_jax can start Python with
-``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` itself.
+So the entry points that run long jitted loops (`experiments.train`, `benchmarks.speed`,
+`benchmarks.time_to_quality`) call `reexec_with_huge_pages` first thing. It re-executes the same
+command line once, with the groups that apply added to ``GLIBC_TUNABLES``:
+
+  * only on Linux with glibc;
+  * a group is added only if the user set none of its tunables (in ``GLIBC_TUNABLES``, or as
+    glibc's older ``MALLOC_ARENA_MAX`` / ``MALLOC_MMAP_MAX_`` / ``MALLOC_TRIM_THRESHOLD_``);
+  * nothing happens when ``LIDARUP_HUGE_PAGES`` is ``0`` (the opt-out) or no group applies.
+
+Results do not change: only where the memory comes from does. Library code never re-executes
+anything; a program that embeds lidarup_jax can start Python with the same ``GLIBC_TUNABLES``
+itself (`tunables_for`).
 """
 
 from __future__ import annotations
@@ -28,22 +39,25 @@ import os
 import platform
 import sys
 
-__all__ = ["TUNABLE", "OPT_OUT", "huge_page_env", "reexec_with_huge_pages"]
+__all__ = ["HUGE_PAGES", "RETAINED_HEAP", "OPT_OUT", "tunables_for", "huge_page_env", "reexec_with_huge_pages"]
 
-TUNABLE = "glibc.malloc.hugetlb=1"
+HUGE_PAGES = ("glibc.malloc.hugetlb=1",)
+RETAINED_HEAP = ("glibc.malloc.arena_max=1", "glibc.malloc.mmap_max=0", f"glibc.malloc.trim_threshold={64 << 30}")
 OPT_OUT = "LIDARUP_HUGE_PAGES"
 THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
+_OLD_STYLE = {"glibc.malloc.arena_max": "MALLOC_ARENA_MAX", "glibc.malloc.mmap_max": "MALLOC_MMAP_MAX_",
+              "glibc.malloc.trim_threshold": "MALLOC_TRIM_THRESHOLD_"}  # fmt: skip
 
 
-def _glibc_has_hugetlb(libc_version: tuple[str, str]) -> bool:
+def _glibc_version(libc_version: tuple[str, str]) -> tuple[int, int] | None:
     name, version = libc_version
     if name != "glibc":
-        return False
+        return None
     try:
         major, minor = (int(p) for p in version.split(".")[:2])
     except ValueError:
-        return False
-    return (major, minor) >= (2, 35)
+        return None
+    return major, minor
 
 
 def _thp_mode(path: str) -> str | None:
@@ -57,38 +71,59 @@ def _thp_mode(path: str) -> str | None:
     return text[start + 1:end] if 0 <= start < end else None
 
 
-def huge_page_env(environ: dict[str, str], *, system: str | None = None,
-                  libc_version: tuple[str, str] | None = None, thp_mode_file: str = THP_MODE_FILE) -> dict[str, str] | None:
-    """The environment to re-execute with, or None where nothing is to be gained.
+def _user_set(environ: dict[str, str], tunable: str) -> bool:
+    name = tunable.split("=")[0]
+    set_names = {item.split("=")[0] for item in environ.get("GLIBC_TUNABLES", "").split(":")}
+    return name in set_names or _OLD_STYLE.get(name, "") in environ
+
+
+def tunables_for(environ: dict[str, str], *, system: str | None = None, libc_version: tuple[str, str] | None = None,
+                 thp_mode_file: str = THP_MODE_FILE) -> tuple[str, ...]:
+    """The ``name=value`` tunables this process should start with, in addition to what it has.
 
     Args:
       environ: the current environment (not modified).
       system, libc_version, thp_mode_file: the platform facts; by default this machine's
         (`platform.system`, `platform.libc_ver`, the kernel's THP mode file).
     Returns:
-      A copy of ``environ`` with `TUNABLE` appended to ``GLIBC_TUNABLES``, or None (see the
-      module docstring for when).
+      `HUGE_PAGES` and/or `RETAINED_HEAP` where each applies (module docstring), else ``()``.
     """
-    if environ.get(OPT_OUT, "") == "0":
+    if environ.get(OPT_OUT, "") == "0" or (system or platform.system()) != "Linux":
+        return ()
+    version = _glibc_version(libc_version or platform.libc_ver())
+    if version is None:
+        return ()
+    added: tuple[str, ...] = ()
+    if version >= (2, 35) and _thp_mode(thp_mode_file) == "madvise" and not _user_set(environ, HUGE_PAGES[0]):
+        added += HUGE_PAGES
+    if version >= (2, 26) and not any(_user_set(environ, t) for t in RETAINED_HEAP):
+        added += RETAINED_HEAP
+    return added
+
+
+def huge_page_env(environ: dict[str, str], **platform_facts) -> dict[str, str] | None:
+    """The environment to re-execute with, or None where nothing is to be gained.
+
+    Args:
+      environ: the current environment (not modified).
+      platform_facts: ``system``, ``libc_version``, ``thp_mode_file`` as for `tunables_for`.
+    Returns:
+      A copy of ``environ`` with `tunables_for` appended to ``GLIBC_TUNABLES``, or None when
+      that adds nothing.
+    """
+    added = tunables_for(environ, **platform_facts)
+    if not added:
         return None
-    tunables = environ.get("GLIBC_TUNABLES", "")
-    if "glibc.malloc.hugetlb" in tunables:
-        return None
-    if (system or platform.system()) != "Linux":
-        return None
-    if not _glibc_has_hugetlb(libc_version or platform.libc_ver()):
-        return None
-    if _thp_mode(thp_mode_file) != "madvise":
-        return None
+    current = environ.get("GLIBC_TUNABLES", "")
     env = dict(environ)
-    env["GLIBC_TUNABLES"] = f"{tunables}:{TUNABLE}" if tunables else TUNABLE
+    env["GLIBC_TUNABLES"] = ":".join(([current] if current else []) + list(added))
     return env
 
 
 def reexec_with_huge_pages() -> None:
-    """Replace this process by the same command line with huge pages on, where `huge_page_env`
-    says so; otherwise return at once. Call it first in a ``__main__`` block, before any work:
-    the process restarts from the beginning (same pid, same arguments)."""
+    """Replace this process by the same command line with the allocator settings on, where
+    `huge_page_env` says so; otherwise return at once. Call it first in a ``__main__`` block,
+    before any work: the process restarts from the beginning (same pid, same arguments)."""
     env = huge_page_env(dict(os.environ))
     if env is None:
         return
@@ -96,5 +131,6 @@ def reexec_with_huge_pages() -> None:
     sys.stderr.flush()
     try:
         os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
-    except OSError as err:  # no usable interpreter path: carry on without huge pages
-        print(f"lidarup_jax: could not restart with {TUNABLE} ({err}); continuing without", file=sys.stderr)
+    except OSError as err:  # no usable interpreter path: carry on without them
+        print(f"lidarup_jax: could not restart with GLIBC_TUNABLES={env['GLIBC_TUNABLES']} ({err}); continuing without",
+              file=sys.stderr)
