@@ -3,34 +3,38 @@
 XLA CPU allocates each call's temporary buffer afresh: 2.4 GB for config c's training step at
 batch 1, 0.5 GB for an 8-step sample. By default glibc serves any block over 32 MB with its own
 ``mmap`` and unmaps it when it is freed, so every call faults in fresh pages, which costs kernel
-time in each step. glibc tunables fix that; they are read only when a process starts. One of two
-groups is used:
+time in each step. Two groups of glibc tunables fix that; they are read only when a process starts:
 
-  * **a retained heap**, ``glibc.malloc.arena_max=1``, ``glibc.malloc.mmap_max=0`` and
-    ``glibc.malloc.trim_threshold`` at 64 GiB (glibc 2.26+), wherever the user has set none of
-    these three. Every block then comes from the main (``brk``) heap, and freed memory stays
-    mapped, so the next call reuses pages that are already there: no faults at all once warm.
-    ``arena_max=1`` is what makes it work: glibc's other arenas map their own heaps even with
-    ``mmap_max=0``. The cost: the process keeps its peak heap until it exits, and all threads
-    share one arena (XLA allocates few, large blocks). On a 2-core AMD EPYC KVM guest, config c's
-    step timed alone took 3.96-4.34 s, against 4.15-4.55 s with huge pages (five alternating
-    pairs, four won), and 0.00-0.08 s of kernel time, against 0.27-0.43 s. Beside a PyTorch twin
-    in the same process, huge pages left 1.5-3.1 s of kernel time per step
-    (`benchmarks/RESULTS.md`, 2026-12-23).
   * **huge pages**, ``glibc.malloc.hugetlb=1`` (glibc 2.35+, the kernel's THP mode at
-    ``madvise``), where the user's own heap settings keep the retained heap out. Blocks are marked
-    for transparent huge pages: a step's faults went from 1.3 million to about 6,000 and the step
-    from 15.35 s to 12.95 s (2026-12-22, with 5.25 GB of scratch then). Both groups together were
-    no faster than the retained heap alone, and in 3 of 49 warm steps their heap grew by a whole
-    scratch block (3 s of kernel time; 7.1 GiB resident after 30 steps, against 4.6 GiB).
+    ``madvise``): the heap and mmapped blocks are marked for transparent huge pages. On a 2-core
+    AMD EPYC KVM guest that cut a step's faults from 1.3 million to about 6,000, and the step from
+    15.35 s to 12.95 s (`benchmarks/RESULTS.md`, 2026-12-22; 5.25 GB of scratch then).
+  * **a retained heap**, ``glibc.malloc.arena_max=1``, ``glibc.malloc.mmap_max=0`` and
+    ``glibc.malloc.trim_threshold`` at 64 GiB (glibc 2.26+): every block comes from the main
+    (``brk``) heap and freed memory stays mapped, so the next call reuses pages that are already
+    there: no faults once warm. ``arena_max=1`` is what makes it work: glibc's other arenas map
+    their own heaps even with ``mmap_max=0``. With huge pages alone, the kernel still had to find
+    and zero fresh huge pages for each step; beside a PyTorch twin in the same process that took
+    1.5-3.1 s of kernel time per step.
+
+Measured on that machine (2026-12-23): config c's step, timed alone, took 3.94-4.23 s with both
+groups against 4.15-4.55 s with huge pages only; beside the twin, 4.3-4.7 s against 4.9-5.9 s.
+Each group is needed: the retained heap alone made the tiny model's training step 16-17 %
+slower than both (probably the 4 KiB pages under its heap), and huge pages alone keep the faults. The
+costs: the process keeps its peak heap until it exits, all threads share one arena (XLA
+allocates few, large blocks), and in 3 of 49 warm config c steps the heap grew by a whole scratch
+block (3 s of kernel time once; 7.1 GiB resident after 30 steps, against 4.9 GiB with huge
+pages only).
 
 So the entry points that run long jitted loops (`experiments.train`, `benchmarks.speed`,
 `benchmarks.time_to_quality`, `benchmarks.page_faults`) call `reexec_with_huge_pages` first thing.
-It re-executes the same command line once, with the group that applies added to
-``GLIBC_TUNABLES``, on Linux with glibc only. The user's settings are never overridden: they
-count in ``GLIBC_TUNABLES`` or as glibc's older ``MALLOC_ARENA_MAX`` / ``MALLOC_MMAP_MAX_`` /
-``MALLOC_TRIM_THRESHOLD_``. Nothing happens when ``LIDARUP_HUGE_PAGES`` is ``0`` (the opt-out)
-or no group applies.
+It re-executes the same command line once, with the groups that apply added to
+``GLIBC_TUNABLES``:
+
+  * only on Linux with glibc;
+  * a group is added only if the user set none of its tunables (in ``GLIBC_TUNABLES``, or as
+    glibc's older ``MALLOC_ARENA_MAX`` / ``MALLOC_MMAP_MAX_`` / ``MALLOC_TRIM_THRESHOLD_``);
+  * nothing happens when ``LIDARUP_HUGE_PAGES`` is ``0`` (the opt-out) or no group applies.
 
 Results do not change: only where the memory comes from does. Library code never re-executes
 anything; a program that embeds lidarup_jax can start Python with the same ``GLIBC_TUNABLES``
@@ -90,21 +94,19 @@ def tunables_for(environ: dict[str, str], *, system: str | None = None, libc_ver
       system, libc_version, thp_mode_file: the platform facts; by default this machine's
         (`platform.system`, `platform.libc_ver`, the kernel's THP mode file).
     Returns:
-      `RETAINED_HEAP` where it applies, else `HUGE_PAGES` where that applies (module docstring),
-      else ``()``.
+      `HUGE_PAGES` and/or `RETAINED_HEAP` where each applies (module docstring), else ``()``.
     """
     if environ.get(OPT_OUT, "") == "0" or (system or platform.system()) != "Linux":
         return ()
     version = _glibc_version(libc_version or platform.libc_ver())
     if version is None:
         return ()
-    if version >= (2, 26) and not any(_user_set(environ, t) for t in RETAINED_HEAP):
-        return RETAINED_HEAP
-    if set(RETAINED_HEAP) <= set(environ.get("GLIBC_TUNABLES", "").split(":")):
-        return ()  # already restarted with it (or a parent was): huge pages are not wanted beside it
+    added: tuple[str, ...] = ()
     if version >= (2, 35) and _thp_mode(thp_mode_file) == "madvise" and not _user_set(environ, HUGE_PAGES[0]):
-        return HUGE_PAGES
-    return ()
+        added += HUGE_PAGES
+    if version >= (2, 26) and not any(_user_set(environ, t) for t in RETAINED_HEAP):
+        added += RETAINED_HEAP
+    return added
 
 
 def huge_page_env(environ: dict[str, str], **platform_facts) -> dict[str, str] | None:

@@ -11,8 +11,8 @@ import pytest
 from lidarup_jax import huge_pages
 
 LINUX_GLIBC = dict(system="Linux", libc_version=("glibc", "2.36"))
+BOTH = ":".join(huge_pages.HUGE_PAGES + huge_pages.RETAINED_HEAP)
 RETAINED = ":".join(huge_pages.RETAINED_HEAP)
-MADVISE = "always [madvise] never\n"
 
 
 @pytest.fixture
@@ -25,61 +25,60 @@ def thp_file(tmp_path):
     return make
 
 
-def test_the_retained_heap_is_added_and_the_rest_kept(thp_file):
-    path = thp_file(MADVISE)
+def test_madvise_mode_adds_both_groups_and_keeps_the_rest(thp_file):
+    path = thp_file("always [madvise] never\n")
     env = huge_pages.huge_page_env({"PATH": "/bin"}, thp_mode_file=path, **LINUX_GLIBC)
-    assert env == {"PATH": "/bin", "GLIBC_TUNABLES": RETAINED}
-    assert RETAINED == "glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=68719476736"
+    assert env == {"PATH": "/bin", "GLIBC_TUNABLES": BOTH}
+    assert BOTH.split(":")[1:] == ["glibc.malloc.arena_max=1", "glibc.malloc.mmap_max=0",
+                                   "glibc.malloc.trim_threshold=68719476736"]
     env = huge_pages.huge_page_env({"GLIBC_TUNABLES": "glibc.rtld.optional_static_tls=512"}, thp_mode_file=path,
                                    **LINUX_GLIBC)
-    assert env["GLIBC_TUNABLES"] == f"glibc.rtld.optional_static_tls=512:{RETAINED}"
+    assert env["GLIBC_TUNABLES"] == f"glibc.rtld.optional_static_tls=512:{BOTH}"
 
 
 @pytest.mark.parametrize("environ", [{"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"},
                                      {"GLIBC_TUNABLES": "glibc.malloc.trim_threshold=0"},
                                      {"GLIBC_TUNABLES": "glibc.malloc.mmap_max=4"}, {"MALLOC_ARENA_MAX": "4"},
                                      {"MALLOC_MMAP_MAX_": "1"}, {"MALLOC_TRIM_THRESHOLD_": "1"}])
-def test_any_heap_setting_of_the_users_falls_back_to_huge_pages(thp_file, environ):
-    env = huge_pages.huge_page_env(environ, thp_mode_file=thp_file(MADVISE), **LINUX_GLIBC)
+def test_any_heap_setting_of_the_users_keeps_that_whole_group_out(thp_file, environ):
+    env = huge_pages.huge_page_env(environ, thp_mode_file=thp_file("always [madvise] never\n"), **LINUX_GLIBC)
     before = environ.get("GLIBC_TUNABLES")
     assert env["GLIBC_TUNABLES"] == (f"{before}:" if before else "") + "glibc.malloc.hugetlb=1"
-    for mode in ("[always] madvise never\n", "always madvise [never]\n"):  # no huge pages to gain there
-        assert huge_pages.huge_page_env(environ, thp_mode_file=thp_file(mode), **LINUX_GLIBC) is None
-    old_glibc = dict(system="Linux", libc_version=("glibc", "2.34"))  # no hugetlb tunable before 2.35
-    assert huge_pages.huge_page_env(environ, thp_mode_file=thp_file(MADVISE), **old_glibc) is None
 
 
 @pytest.mark.parametrize("hugetlb", ["glibc.malloc.hugetlb=0", "glibc.malloc.hugetlb=1"])
 def test_a_huge_page_setting_of_the_users_is_kept(thp_file, hugetlb):
-    env = huge_pages.huge_page_env({"GLIBC_TUNABLES": hugetlb}, thp_mode_file=thp_file(MADVISE), **LINUX_GLIBC)
+    env = huge_pages.huge_page_env({"GLIBC_TUNABLES": hugetlb}, thp_mode_file=thp_file("always [madvise] never\n"),
+                                   **LINUX_GLIBC)
     assert env["GLIBC_TUNABLES"] == f"{hugetlb}:{RETAINED}"
 
 
 @pytest.mark.parametrize("environ", [{"LIDARUP_HUGE_PAGES": "0"},
-                                     {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0:glibc.malloc.arena_max=8"},
-                                     {"GLIBC_TUNABLES": RETAINED}, {"GLIBC_TUNABLES": f"glibc.foo=1:{RETAINED}:glibc.bar=2"}])
-def test_opt_out_both_kinds_set_or_the_retained_heap_in_place_changes_nothing(thp_file, environ):
-    assert huge_pages.huge_page_env(environ, thp_mode_file=thp_file(MADVISE), **LINUX_GLIBC) is None
+                                     {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0:glibc.malloc.arena_max=8"}])
+def test_opt_out_or_both_groups_set_changes_nothing(thp_file, environ):
+    path = thp_file("always [madvise] never\n")
+    assert huge_pages.huge_page_env(environ, thp_mode_file=path, **LINUX_GLIBC) is None
 
 
 @pytest.mark.parametrize("mode", ["[always] madvise never\n", "always madvise [never]\n", "garbled\n"])
-def test_the_retained_heap_does_not_depend_on_the_thp_mode(thp_file, mode):
+def test_huge_pages_only_in_madvise_mode_the_retained_heap_always(thp_file, mode):
     assert huge_pages.huge_page_env({}, thp_mode_file=thp_file(mode), **LINUX_GLIBC) == {"GLIBC_TUNABLES": RETAINED}
     missing = os.path.join(os.path.dirname(thp_file(mode)), "absent")
     assert huge_pages.huge_page_env({}, thp_mode_file=missing, **LINUX_GLIBC) == {"GLIBC_TUNABLES": RETAINED}
 
 
-@pytest.mark.parametrize("libc,wanted", [(("glibc", "2.35"), RETAINED), (("glibc", "2.26"), RETAINED),
-                                         (("glibc", "2.25"), None)])
-def test_the_retained_heap_needs_glibc_2_26(thp_file, libc, wanted):
-    env = huge_pages.huge_page_env({}, system="Linux", libc_version=libc, thp_mode_file=thp_file(MADVISE))
+@pytest.mark.parametrize("libc,wanted", [(("glibc", "2.35"), BOTH), (("glibc", "2.34"), RETAINED),
+                                         (("glibc", "2.26"), RETAINED), (("glibc", "2.25"), None)])
+def test_each_group_needs_the_glibc_that_has_its_tunables(thp_file, libc, wanted):
+    env = huge_pages.huge_page_env({}, system="Linux", libc_version=libc, thp_mode_file=thp_file("always [madvise] never\n"))
     assert (env and env["GLIBC_TUNABLES"]) == wanted
 
 
 @pytest.mark.parametrize("system,libc", [("Darwin", ("", "")), ("Linux", ("musl", "1.2")), ("Linux", ("glibc", "")),
                                          ("Linux", ("", "")), ("Windows", ("glibc", "2.36"))])
 def test_other_systems_and_other_libcs_are_left_alone(thp_file, system, libc):
-    assert huge_pages.huge_page_env({}, system=system, libc_version=libc, thp_mode_file=thp_file(MADVISE)) is None
+    path = thp_file("always [madvise] never\n")
+    assert huge_pages.huge_page_env({}, system=system, libc_version=libc, thp_mode_file=path) is None
 
 
 def test_reexec_restarts_the_same_command_once_where_it_helps(tmp_path):
