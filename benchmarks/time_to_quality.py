@@ -231,7 +231,7 @@ def main(argv=None) -> int:
         errors = _errors_from_json(Path(args.results)) if args.results else _errors_from_meta(read_meta(path))
     if args.data_dir:
         from experiments.distill import score_models
-        from experiments.regress import load_part
+        from lidarup_jax.data.parts import load_part
 
         images, _ = load_part("val", args.data_dir, teacher.config.image)
         scored = score_models(models, images, point_metrics=False)

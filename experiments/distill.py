@@ -41,8 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from lidarup_jax.data import sources
+from lidarup_jax.data.parts import load_part
 from lidarup_jax.diffusion import distill, sampling
 from lidarup_jax.evaluation import scan_keys
+from lidarup_jax.evaluation.offsets import score_offsets, table_markdown
 from lidarup_jax.geometry.sensors import get_sensor
 from lidarup_jax.model.checkpoint import (
     CheckpointError,
@@ -56,7 +58,6 @@ from lidarup_jax.model.checkpoint import (
 from lidarup_jax.model.params import ModelParams
 from lidarup_jax.regression import RegressionSettings, draw_batch
 
-from experiments.regress import load_part, score_offsets, table_markdown
 from experiments.run_checks import RunError, check_resume, dispatch
 
 BATCH_STREAM = 0xBA7C  # fold_in of the state's key that draws the data batch (the step splits the key itself)

@@ -35,13 +35,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lidarup_jax import evaluation, regression
-from lidarup_jax.data import sources, splits
+from lidarup_jax import regression
+from lidarup_jax.data.parts import load_part
 from lidarup_jax.diffusion import sampling
 from lidarup_jax.diffusion.prior import column_fill
 from lidarup_jax.diffusion.training import init_train_state
 from lidarup_jax.evaluation import baselines, scan_keys
-from lidarup_jax.geometry.sensors import get_sensor
+from lidarup_jax.evaluation.offsets import score_offsets, table_markdown
 from lidarup_jax.model.checkpoint import (
     CheckpointError,
     TrainCheckpointer,
@@ -62,12 +62,6 @@ from lidarup_jax.regression import (
 from experiments.run_checks import RunError, check_resume, dispatch
 
 ENTRY_CHOICES = ("nearest", "bilinear", "fill", "regress", "regress/keep", "ours@8")
-_TABLE = (("masked", "depth_mae_m", "masked depth MAE [m]"), ("seed", "depth_mae_m", "seed depth MAE [m]"),
-          ("masked", "chamfer_mean_m", "masked Chamfer [m]"), ("masked", "voxel_tulip_f1", "masked voxel F1"),
-          ("seed", "chamfer_mean_m", "seed Chamfer [m]"), ("seed", "voxel_tulip_f1", "seed voxel F1"),
-          ("masked", "reflectance_mae", "masked refl. MAE"), ("seed", "reflectance_mae", "seed refl. MAE"))  # fmt: skip
-
-
 _Fail = RunError
 
 
@@ -122,50 +116,6 @@ def score_part(params, images, names, *, ratio=4, offsets=(0,), entries=ENTRY_CH
 
     return score_offsets(predict, entries, images, spec, ratio=ratio, offsets=offsets, point_metrics=point_metrics,
                          batch_size=batch_size)  # fmt: skip
-
-
-def score_offsets(predict, names, images, spec, *, ratio=4, offsets=(0,), point_metrics=True, batch_size=2) -> dict:
-    """The shared scoring loop: thin dense ``images`` (N, H, W, 2) at each row offset r0, let
-    ``predict(gt, mask, r0, scan_indices)`` return ``{name: (B, H, W, 2) prediction}`` per batch,
-    and accumulate `lidarup_jax.evaluation.entry_update` per name.
-
-    Returns ``{name: {"masked": {...}, "seed": {...}, "per_offset": {r0: {"masked", "seed"}}}}``
-    (the top level is the mean over the offsets).
-    """
-    sensor = get_sensor("hdl64e")
-    geometry = sensor if sensor.image_spec == spec else spec
-    settings = evaluation.EvalSettings(methods=("fill",), point_metrics=point_metrics)
-    images = np.asarray(images, np.float32)
-    per_offset = {}
-    for r0 in offsets:
-        states = {e: evaluation.entry_init() for e in names}
-        gen_rows = (np.arange(images.shape[1]) - r0) % ratio != 0
-        for start in range(0, len(images), batch_size):
-            gt = images[start:start + batch_size]
-            mask = np.broadcast_to(gen_rows[None, :, None], gt.shape[:3]).astype(np.float32)
-            preds = predict(gt, mask, r0, range(start, start + len(gt)))
-            for e in names:
-                states[e] = evaluation.entry_update(states[e], np.asarray(preds[e]), gt, mask > 0.5, spec,
-                                                    geometry=geometry, settings=settings)  # fmt: skip
-        per_offset[r0] = {e: evaluation.entry_result(s) for e, s in states.items()}
-    out = {}
-    for e in names:
-        mean = {}
-        for protocol in ("masked", "seed"):
-            keys = [k for k, v in per_offset[offsets[0]][e][protocol].items() if isinstance(v, float)]
-            mean[protocol] = {k: float(np.mean([per_offset[r][e][protocol][k] for r in offsets])) for k in keys}
-        out[e] = {**mean, "per_offset": {str(r): {p: per_offset[r][e][p] for p in ("masked", "seed")} for r in offsets}}
-    return out
-
-
-def table_markdown(results: dict, title: str = "") -> str:
-    """One markdown row per entry: depth MAE, Chamfer, voxel F1, reflectance MAE under both protocols."""
-    head = "| entry | " + " | ".join(t for _, _, t in _TABLE) + " |"
-    lines = ([f"### {title}", ""] if title else []) + [head, "|:--|" + "--:|" * len(_TABLE)]
-    for e, r in results.items():
-        cells = [r[p].get(k, float("nan")) for p, k, _ in _TABLE]
-        lines.append(f"| {e} | " + " | ".join(f"{v:.4f}" if "refl" in t else f"{v:.3f}" for v, (_, _, t) in zip(cells, _TABLE)) + " |")
-    return "\n".join(lines) + "\n"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -229,21 +179,6 @@ def _config(args):
         ema_schedule="constant", crop_width=args.crop_width or None, checkpoint_every=args.checkpoint_every,
         log_every=args.log_every,
     )  # fmt: skip
-
-
-def load_part(part: str, data_dir, spec, split=None, count=None):
-    """(images (N, H, W, 2) float32, file names) of one part of the split under ``data_dir``,
-    projected as `experiments.evaluate` projects scan files for a model of image ``spec``;
-    ``count`` keeps only that many scans, spread over the part's scenes."""
-    try:
-        files = splits.split_files(part, data_dir, entries=splits.read_split(split), count=count)
-    except splits.SplitError as exc:
-        raise _Fail(f"{exc} (gather them with python -m experiments.gather_real)") from exc
-    sensor = get_sensor("hdl64e")
-    geometry = sensor if sensor.image_spec == spec else spec
-    src = sources.BinDirectorySource.from_files([str(f) for f in files], geometry)
-    images = np.stack([np.asarray(src[i]["image"], np.float32) for i in range(len(src))])
-    return images, [Path(f).name for f in src.files]
 
 
 def _run_meta(args) -> dict:
