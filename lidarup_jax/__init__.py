@@ -12,10 +12,6 @@ Names are imported lazily so that `import lidarup_jax` stays cheap.
 
 from importlib import import_module
 
-from lidarup_jax import _compat
-
-_compat.install()  # the pre-layout module names (lidarup_jax.sampling, ...) keep working
-
 __version__ = "0.1.0"
 
 _EXPORTS = {

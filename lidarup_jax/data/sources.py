@@ -16,8 +16,8 @@ listed, so that a broken download fails in seconds rather than hours into traini
 
 Where things live: reading and checking one scan in `lidarup_jax.data.scans`, the base class
 and its skip policy in `lidarup_jax.data.scan_source`, the prepared TFDS datasets
-(`TfdsSource`) beside their builders in `lidarup_jax.data.datasets`. Their names stay
-importable from here.
+(`TfdsSource`) beside their builders in `lidarup_jax.data.datasets`. The names from `scans`
+and `scan_source` stay importable from here.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from lidarup_jax import _compat
 from lidarup_jax.checks import positive_int
 from lidarup_jax.data.scan_source import LockPickling, ScanSource, SkipStats
 from lidarup_jax.data.scans import (
@@ -62,12 +61,6 @@ __all__ = [
     "list_scan_files",
     "read_scan",
 ]
-
-
-def __getattr__(name: str):
-    if name == "TfdsSource":  # moved beside the TFDS builders
-        return _compat.forward(__name__, "lidarup_jax.data.datasets", name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _project(points: np.ndarray, spec) -> np.ndarray:

@@ -228,7 +228,6 @@ def test_builder_names_map_to_the_prepare_command_and_back():
     assert datasets.tfds_name("semantickitti/spherical_1024") == "semantic_kitti/spherical_1024"
 
 
-def test_tfds_source_lives_beside_the_builders_and_its_old_name_still_works():
-    with pytest.warns(DeprecationWarning, match="lidarup_jax.data.datasets.TfdsSource"):
-        assert sources.TfdsSource is TfdsSource
+def test_tfds_source_lives_beside_the_builders_only():
     assert issubclass(TfdsSource, sources.ScanSource)
+    assert not hasattr(sources, "TfdsSource")  # the pre-layout alias is gone (issue 30)
