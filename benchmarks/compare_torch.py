@@ -17,11 +17,9 @@ import time
 
 import numpy as np
 
-from benchmarks.speed import Report, _config, _env, _write_json, measure_peak
+from benchmarks.common import Report, bench_config, environment, measure_peak, write_json
 
 __all__ = ["compare_torch", "interleaved_medians"]
-
-
 
 
 def interleaved_medians(fns: dict, repeats: int, pause_s: float = 0.05, warmup: bool = True) -> dict:
@@ -250,10 +248,10 @@ def compare_torch(args, report: Report) -> list[dict]:
     from lidarup_jax.model.denoiser import init_params
     from lidarup_jax.model.params import count_parameters
 
-    env = _env()
+    env = environment()
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
-    params = torch_twin.randomized_weights(init_params(_config(args.config, "float32", args.height, args.width),
+    params = torch_twin.randomized_weights(init_params(bench_config(args.config, "float32", args.height, args.width),
                                                        jax.random.key(0)))
     spec = params.config.image
     report(f"# ours vs the PyTorch twin: config {args.config} ({count_parameters(params):,} weights), "
@@ -282,5 +280,5 @@ def compare_torch(args, report: Report) -> list[dict]:
         _compare_training(args, params, parts, report, records)
     report(f"\nload average (1/5/15 min) at the end: {' / '.join(f'{v:.1f}' for v in os.getloadavg())} "
            f"on {os.cpu_count()} cores")
-    _write_json(args.json, records)
+    write_json(args.json, records)
     return records

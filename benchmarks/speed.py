@@ -37,10 +37,8 @@ if __name__ == "__main__":  # before the heavy imports: the process may restart 
     reexec_with_huge_pages()
 
 import argparse
-import dataclasses
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -48,6 +46,9 @@ import tempfile
 import time
 
 import numpy as np
+
+from benchmarks.common import Report, bench_config, environment, measure_peak, median_time, write_json
+from benchmarks.compare_torch import compare_torch
 
 # XLA CPU options that could route convolutions / matmuls to other kernel libraries (oneDNN uses
 # AMX / AVX-512-BF16 where the CPU has them). Names come from jaxlib's own flag list.
@@ -96,69 +97,6 @@ def _parser():
     return p
 
 
-class Report:
-    """Lines printed as they come and kept, to be written as markdown at the end."""
-
-    def __init__(self):
-        self.lines: list[str] = []
-
-    def __call__(self, line: str = "") -> None:
-        print(line, flush=True)
-        self.lines.append(line)
-
-    def write(self, path: str | None) -> None:
-        if path:
-            with open(path, "w") as f:
-                f.write("\n".join(self.lines) + "\n")
-            print(f"wrote {path}")
-
-
-def _config(name: str, dtype: str, height: int | None = None, width: int | None = None):
-    from lidarup_jax.model.config import load_config
-
-    cfg = load_config(name)
-    image = dataclasses.replace(cfg.image, height=height or cfg.image.height, width=width or cfg.image.width,
-                                beam_elevations_deg=None if height else cfg.image.beam_elevations_deg)
-    return dataclasses.replace(cfg, image=image, model=dataclasses.replace(cfg.model, compute_dtype=dtype))
-
-
-def _median_time(fn, repeats: int, warmup: int = 1):
-    import jax
-
-    for _ in range(warmup):
-        jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-
-def measure_peak_gflops(dtype: str = "float32", n: int | None = None, repeats: int = 5) -> float:
-    """Measured matmul throughput in GFLOP/s (2 n^3 per n x n product)."""
-    import jax
-    import jax.numpy as jnp
-
-    on_cpu = jax.default_backend() == "cpu"
-    n = n or (4096 if on_cpu else 8192)
-    dt = jnp.float32 if dtype == "float32" else jnp.bfloat16
-    a = jax.random.normal(jax.random.key(0), (n, n), dt)
-    b = jax.random.normal(jax.random.key(1), (n, n), dt)
-    mm = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=dt, precision="highest" if dtype == "float32" else None))
-    t = _median_time(lambda: mm(a, b), repeats, warmup=2)
-    return 2.0 * n**3 / t / 1e9
-
-
-def measure_peak(dtype: str = "float32", sizes=None, repeats: int = 3) -> tuple[float, dict]:
-    """(best GFLOP/s, {n: GFLOP/s}) over square matmuls of several sizes, in this process."""
-    import jax
-
-    sizes = sizes or ((1024, 2048, 3072, 4096) if jax.default_backend() == "cpu" else (4096, 8192, 16384))
-    by_size = {n: measure_peak_gflops(dtype, n, repeats) for n in sizes}
-    return max(by_size.values()), by_size
-
-
 def forward_flops(params, batch: int) -> float:
     """FLOPs of one network forward at `batch` from XLA's cost analysis."""
     import jax
@@ -204,7 +142,7 @@ def _child_compile(cache_dir: str, args) -> None:
     from lidarup_jax.diffusion import sampling
     from lidarup_jax.model.denoiser import init_params
 
-    params = init_params(_config(args.config, "float32", args.height, args.width), jax.random.key(0))
+    params = init_params(bench_config(args.config, "float32", args.height, args.width), jax.random.key(0))
     spec = params.config.image
     dense = jnp.zeros((1, spec.height, spec.width, 2), jnp.float32)
     mask = jnp.ones((1, spec.height, spec.width), jnp.float32)
@@ -236,34 +174,6 @@ def measure_compile_times(args) -> dict:
     return out
 
 
-def cpu_description() -> str:
-    """The CPU's model name and its matrix/bf16 features (from /proc/cpuinfo where readable)."""
-    name, flags = platform.processor() or platform.machine(), set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    name = value.strip()
-                elif key.strip() == "flags":
-                    flags = set(value.split())
-    except OSError:
-        pass
-    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
-    have = [f for f in wanted if f in flags]
-    return f"{name}, {os.cpu_count()} cores" + (f", {' '.join(have)}" if have else "") + (
-        "; no AMX" if flags and "amx_bf16" not in flags else "")
-
-
-def _env() -> dict:
-    import jax
-
-    device = jax.devices()[0]
-    return {"device": f"{device.platform}:{getattr(device, 'device_kind', '?')}", "num_devices": jax.device_count(),
-            "jax": jax.__version__, "python": platform.python_version(), "host": cpu_description(),
-            "cpu_count": os.cpu_count(), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
-
-
 def _time_steps(args, params, sparse, base, gflop, peak, t_fwd, report, records):
     """The --steps rows of one (dtype, batch): latency, floor, overhead, compile (first call - latency)."""
     import jax
@@ -278,7 +188,7 @@ def _time_steps(args, params, sparse, base, gflop, peak, t_fwd, report, records)
         t0 = time.perf_counter()
         jax.block_until_ready(sampling.upsample(params, sparse, steps=steps, key=key))
         first = time.perf_counter() - t0
-        t = _median_time(lambda: sampling.upsample(params, sparse, steps=steps, key=key), args.repeats, warmup=0)
+        t = median_time(lambda: sampling.upsample(params, sparse, steps=steps, key=key), args.repeats, warmup=0)
         floor = steps * gflop / peak
         compile_s = max(first - t, 0.0)
         records.append(dict(base, what="upsample", steps=steps, evaluations=steps, median_s=t, scans_per_s=batch / t,
@@ -295,7 +205,7 @@ def _time_repaint(args, params, sparse, base, gflop, peak, records):
 
     t_from, t_to = sampling.repaint_schedule(args.repaint_steps, args.resamples, 1)
     evals = int(np.sum(t_to < t_from))
-    t = _median_time(lambda: sampling.repaint(params, sparse, steps=args.repaint_steps, resamples=args.resamples),
+    t = median_time(lambda: sampling.repaint(params, sparse, steps=args.repaint_steps, resamples=args.resamples),
                      max(1, args.repeats - 2))
     floor = evals * gflop / peak
     records.append(dict(base, what="repaint", steps=args.repaint_steps, evaluations=evals, median_s=t,
@@ -311,7 +221,7 @@ def run(args, report: Report) -> list[dict]:
     from lidarup_jax.model.denoiser import denoise, init_params
     from lidarup_jax.model.params import count_parameters
 
-    env = _env()
+    env = environment()
     report(f"# lidarup-jax speed: config {args.config}, {env['device']}, jax {env['jax']}, python {env['python']}")
     report(f"host: {env['host']}; GLIBC_TUNABLES={env['glibc_tunables'] or '(unset)'}")
     records: list[dict] = []
@@ -322,7 +232,7 @@ def run(args, report: Report) -> list[dict]:
                f"warm (persistent cache) {compile_info['warm_compile_s']:.2f} s")
     table = []
     for dtype in args.dtype:
-        params = init_params(_config(args.config, dtype, args.height, args.width), jax.random.key(0))
+        params = init_params(bench_config(args.config, dtype, args.height, args.width), jax.random.key(0))
         spec = params.config.image
         peak, by_size = measure_peak(dtype, args.peak_sizes)
         report(f"\n[{dtype}] {spec.height}x{spec.width}, parameters {count_parameters(params):,}; matmul peak "
@@ -333,7 +243,7 @@ def run(args, report: Report) -> list[dict]:
             lam = jnp.zeros((batch,), jnp.float32)
             fwd = jax.jit(denoise)
             prior = _prior_input(params, x)
-            t_fwd = _median_time(lambda: fwd(params, x, lam, prior=prior), args.repeats)
+            t_fwd = median_time(lambda: fwd(params, x, lam, prior=prior), args.repeats)
             sparse = jnp.clip(x[:, :: params.config.eval_ratio], -1, 1)
             base = dict(env, config=args.config, height=spec.height, width=spec.width, dtype=dtype, batch=batch,
                         gflop_per_forward=gflop / batch, peak_gflops=peak, **compile_info)
@@ -355,17 +265,8 @@ def run(args, report: Report) -> list[dict]:
     for r in records:
         r["peak_memory_bytes"] = mem
         r["peak_memory_kind"] = mem_kind
-    _write_json(args.json, records)
+    write_json(args.json, records)
     return records
-
-
-def _write_json(path, records):
-    if path:
-        tmp = path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(records, f, indent=1)
-        os.replace(tmp, path)
-        print(f"wrote {len(records)} records to {path}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -387,13 +288,13 @@ def _child_sweep(args) -> None:
         x = jax.random.normal(jax.random.key(0), (1, 64, 1024, 128), dt)
         k = jax.random.normal(jax.random.key(1), (3, 3, 128, 128), dt) * 0.03
         conv = jax.jit(lambda a, b: lax.conv_general_dilated(a, b, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")))
-        out[f"conv_{dtype}_gflops"] = 2 * 64 * 1024 * 128 * 128 * 9 / _median_time(lambda: conv(x, k), args.repeats) / 1e9
-        params = init_params(_config(args.config, dtype, args.height, args.width), jax.random.key(0))
+        out[f"conv_{dtype}_gflops"] = 2 * 64 * 1024 * 128 * 128 * 9 / median_time(lambda: conv(x, k), args.repeats) / 1e9
+        params = init_params(bench_config(args.config, dtype, args.height, args.width), jax.random.key(0))
         spec = params.config.image
         xi = jax.random.normal(jax.random.key(1), (1, spec.height, spec.width, 2), jnp.float32)
         lam = jnp.zeros((1,), jnp.float32)
         fwd = jax.jit(denoise)
-        out[f"forward_{dtype}_s"] = _median_time(lambda: fwd(params, xi, lam, prior=_prior_input(params, xi)), args.repeats)
+        out[f"forward_{dtype}_s"] = median_time(lambda: fwd(params, xi, lam, prior=_prior_input(params, xi)), args.repeats)
     print(json.dumps(out))
 
 
@@ -404,7 +305,7 @@ def xla_sweep(args, report: Report) -> list[dict]:
     if unknown:
         raise ValueError(f"--xla-sweep: unknown flag set(s) {unknown}; known: {list(XLA_FLAG_SETS)}")
     order = ["default"] + [n for n in names if n != "default"] + ["default"]
-    env = _env()
+    env = environment()
     report(f"# XLA CPU flag sweep: config {args.config}, jax {env['jax']}; host: {env['host']}")
     report("\n| flag set | XLA_FLAGS | conv f32 GFLOP/s | conv bf16 GFLOP/s | forward f32 s | forward bf16 s |")
     report("|---|---|--:|--:|--:|--:|")
@@ -431,7 +332,7 @@ def xla_sweep(args, report: Report) -> list[dict]:
         t_best = min(best["forward_float32_s"], best["forward_bfloat16_s"])
         report(f"\nbest forward: {t_best:.3f} s ({best['flag_set']}) = {base / t_best:.2f}× the default float32 "
                f"forward ({base:.3f} s); issue 16's bar for bfloat16 is ≥ 2×")
-    _write_json(args.json, records)
+    write_json(args.json, records)
     return records
 
 
@@ -456,8 +357,6 @@ def main(argv=None) -> int:
         if args.xla_sweep:
             xla_sweep(args, report)
         elif args.compare_torch:
-            from benchmarks.compare_torch import compare_torch
-
             compare_torch(args, report)
         else:
             run(args, report)
