@@ -10,12 +10,15 @@ folders hold these items:
 
 `restore_params(path)` reads only params + meta, so it works on exported models and on
 training work directories alike. Writes go through orbax's atomic temporary-directory rename;
-a step folder without orbax's commit marker is never picked.
+a step folder without orbax's commit marker is never picked. Reads open orbax managers with
+``read_only=True`` and print nothing: orbax's notes about read-only managers are not logged.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 from importlib import resources
 from pathlib import Path
@@ -48,7 +51,34 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, corrupt, or belongs to an incompatible config."""
 
 
+# orbax logs this absl WARNING for every manager opened with read_only=True (each restore opens
+# several), although read-only is exactly what a restore asks for.
+READ_ONLY_NOTE = "Given directory is read only"
+
+
+class _DropReadOnlyNote(logging.Filter):
+    """Drops orbax's `READ_ONLY_NOTE` record and nothing else."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(READ_ONLY_NOTE)
+
+
+@contextlib.contextmanager
+def _read_only_note_dropped():
+    """Within the block, the "absl" logger drops `READ_ONLY_NOTE` (scoped: the filter is removed after)."""
+    logger = logging.getLogger("absl")
+    note_filter = _DropReadOnlyNote()
+    logger.addFilter(note_filter)
+    try:
+        yield
+    finally:
+        logger.removeFilter(note_filter)
+
+
 def _manager(path, *, max_to_keep=None, best_fn=None, read_only=False) -> ocp.CheckpointManager:
+    """An orbax manager of the directory `path`; ``read_only``: one that never writes, opened with
+    options orbax accepts as they are (``save_interval_steps=0``, ``create=False``) and without its
+    read-only note, so that a restore logs no warning."""
     options = ocp.CheckpointManagerOptions(
         max_to_keep=max_to_keep,
         best_fn=best_fn,
@@ -57,8 +87,13 @@ def _manager(path, *, max_to_keep=None, best_fn=None, read_only=False) -> ocp.Ch
         enable_async_checkpointing=False,
         create=not read_only,
         read_only=read_only,
+        save_interval_steps=0 if read_only else 1,
     )
-    return ocp.CheckpointManager(os.path.abspath(os.fspath(path)), options=options)
+    directory = os.path.abspath(os.fspath(path))
+    if not read_only:
+        return ocp.CheckpointManager(directory, options=options)
+    with _read_only_note_dropped():
+        return ocp.CheckpointManager(directory, options=options)
 
 
 def _to_numpy(tree):

@@ -107,3 +107,34 @@ def test_restore_params_reads_a_training_work_directory(tmp_path):
     assert read_meta(workdir)["step"] == 0
     with pytest.raises(CheckpointError, match="no checkpoint"):
         restore_params(tmp_path / "runs")  # neither a checkpoint nor a work directory
+
+
+def test_a_restore_logs_no_read_only_warning(tmp_path, micro_params, caplog, capfd):
+    import logging
+
+    path = save_checkpoint(tmp_path / "model", micro_params, step=3)
+    capfd.readouterr()
+    caplog.set_level(logging.DEBUG, logger="absl")  # every record orbax logs reaches caplog
+    restore_params(path)
+    checkpoint.read_meta(path)
+    assert checkpoint.list_steps(path) == [3]
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert warnings == []
+    assert any("CheckpointManager created" in r.getMessage() for r in caplog.records)  # orbax did log (INFO)
+    assert "WARNING" not in capfd.readouterr().err
+    assert logging.getLogger("absl").filters == []  # the filter is scoped to opening the manager
+    logging.getLogger("absl").warning("Given directory is read only=%s", "elsewhere")
+    assert "Given directory is read only=elsewhere" in caplog.text  # the same note from elsewhere still shows
+
+
+def test_restoring_in_a_fresh_process_prints_no_absl_warning(tmp_path, micro_params):
+    import subprocess
+    import sys
+
+    path = save_checkpoint(tmp_path / "model", micro_params, step=3)
+    code = ("import sys; from lidarup_jax.model.checkpoint import restore_params; "
+            "print(restore_params(sys.argv[1]).config.name)")
+    proc = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == micro_params.config.name
+    assert "WARNING:absl" not in proc.stderr and "read only" not in proc.stderr, proc.stderr
