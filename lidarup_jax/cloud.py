@@ -29,6 +29,11 @@ the evaluation use too), so a result depends only on (key, i, j): never on how s
 
 Range images use the model's depth limits so the network sees the normalisation it was trained
 with. Errors in geometry planning raise `GeometryError` (a ValueError with a one-line hint).
+
+A scan is refused, with `EmptyScanError` (a ValueError), when fewer than `MIN_KNOWN_FRACTION` of
+the pixels of the rows the model is given (its sparse image) hold a return: e.g. a thinned scan
+whose points all lie on generated rows, or a file of ten points. Upsampling it would invent the
+scene rather than fill in the rows between measured beams.
 """
 
 from __future__ import annotations
@@ -57,6 +62,9 @@ from lidarup_jax.regression import is_regression_model, predict
 
 __all__ = [
     "GeometryError",
+    "EmptyScanError",
+    "MIN_KNOWN_FRACTION",
+    "check_known_rows",
     "Geometry",
     "Prepared",
     "UpsampledCloud",
@@ -79,6 +87,18 @@ __all__ = [
 
 class GeometryError(ValueError):
     """The scans' sensor and ratio do not fit the model's image (one line, with a hint)."""
+
+
+class EmptyScanError(ValueError):
+    """A scan with too few returns on the rows the model is given to be upsampled (`check_known_rows`)."""
+
+
+# The smallest share of the sparse image's pixels (the rows the model is given: the sensor's own
+# beams in sparse mode, rows 0, r, 2r, ... in thin mode) that must hold a return for a scan to be
+# upsampled. The real scans of tests/fixtures/lidar hold 34-89 % (64- and 1024-column models), a
+# scan cropped to a camera's field of view about a fifth; below 5 % most of the scene would be
+# invented, not interpolated.
+MIN_KNOWN_FRACTION = 0.05
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,6 +302,26 @@ def prepare_scan(points: np.ndarray, geom: Geometry, rows=None) -> Prepared:
     return Prepared(thin_rows(truth, geom.ratio), np.asarray(kept, np.float32), truth)
 
 
+def check_known_rows(prep: Prepared, geom: Geometry, min_fraction: float = MIN_KNOWN_FRACTION) -> None:
+    """Raise `EmptyScanError` (one line) when fewer than ``min_fraction`` of the pixels of the
+    (H/r, W, 2) sparse image ``prep.sparse`` hold a return (depth channel > -1): the rule of
+    `MIN_KNOWN_FRACTION`; ``min_fraction=0`` accepts every scan."""
+    min_fraction = float(min_fraction)
+    if not 0.0 <= min_fraction <= 1.0:
+        raise ValueError(f"min_known_fraction must lie in [0, 1], got {min_fraction}")
+    sparse = np.asarray(prep.sparse)
+    total = int(np.prod(sparse.shape[:-1]))
+    known = int(np.count_nonzero(sparse[..., 0] > -1.0))
+    if min_fraction == 0.0 or (known > 0 and known >= min_fraction * total):
+        return
+    r = geom.ratio
+    rows = f"the kept rows 0, {r}, {2 * r}, ..." if geom.mode == "thin" else "the sensor's beams"
+    raise EmptyScanError(
+        f"only {known:,} of the {total:,} pixels on {rows} hold a return ({known / max(total, 1):.1%}, at least "
+        f"{min_fraction:.0%} needed): too few points to upsample without inventing the scene"
+    )
+
+
 def aggregate_samples(samples: np.ndarray, spec):
     """K samples (K, H, W, 2) -> depth, reflectance, valid, depth std (each (H, W)).
 
@@ -392,7 +432,8 @@ def _finish_cloud(prep: Prepared, num_input: int, samples: np.ndarray, geom: Geo
 
 
 def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, steps: int = 8, samples: int = 1,
-                    keys=None, pad_to: Optional[int] = None, rows=None) -> list[UpsampledCloud]:
+                    keys=None, pad_to: Optional[int] = None, rows=None,
+                    min_known_fraction: float = MIN_KNOWN_FRACTION) -> list[UpsampledCloud]:
     """Upsample several scans in one batched sampler call.
 
     Args:
@@ -405,8 +446,11 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
       pad_to: repeat the last scan up to this batch size, so that every call of a run has one
         shape and compiles once (the padding's results are dropped).
       rows: optional B per-point beam rows ((N_b,) ints, or None for a scan), see `prepare_scan`.
+      min_known_fraction: refuse a scan whose sparse image has fewer returns than this share of
+        its pixels (`check_known_rows`, default `MIN_KNOWN_FRACTION`; 0 accepts every scan).
     Returns:
-      B `UpsampledCloud`s. Raises ValueError for bad points (shape, NaN/inf, range).
+      B `UpsampledCloud`s. Raises ValueError for bad points (shape, NaN/inf, range) and
+      `EmptyScanError` (naming the scan's position in ``clouds``) for a scan with too few returns.
     """
     if not clouds:
         raise ValueError("upsample_clouds: no scans")
@@ -420,6 +464,11 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
         raise ValueError("upsample_clouds: the regression model is deterministic (one pass); use samples=1")
     preps = [prepare_scan(np.asarray(c), geom, r) for c, r in zip(clouds, rows)]
     b = len(preps)
+    for i, prep in enumerate(preps):
+        try:
+            check_known_rows(prep, geom, min_known_fraction)
+        except EmptyScanError as exc:
+            raise EmptyScanError(f"scan {i} of {b}: {exc}" if b > 1 else str(exc)) from None
     if keys is None:
         keys = scan_keys(None, range(b))
     if getattr(keys, "ndim", 0) != 1 or keys.shape[0] != b:
@@ -443,7 +492,8 @@ def regression_samples(params, sparse: np.ndarray, ratio: int) -> np.ndarray:
 
 
 def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, steps: int = 8, samples: int = 1,
-                    key=None, mode: str = "auto", index: int = 0) -> UpsampledCloud:
+                    key=None, mode: str = "auto", index: int = 0,
+                    min_known_fraction: float = MIN_KNOWN_FRACTION) -> UpsampledCloud:
     """Upsample one point cloud.
 
     Args:
@@ -454,11 +504,14 @@ def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, step
       steps: reverse steps; samples: K samples (mean + depth spread).
       key: PRNG key of the run (default key 0); index: this scan's index in the run, so that
         scan ``index`` gets the same result here as in a batched run (`scan_keys`).
+      min_known_fraction: see `upsample_clouds` (default `MIN_KNOWN_FRACTION`).
     Returns:
-      An `UpsampledCloud`. Raises GeometryError when the sensor does not fit the model and
-      ValueError for bad points.
+      An `UpsampledCloud`. Raises GeometryError when the sensor does not fit the model,
+      `EmptyScanError` when too few of the points lie on the rows the model is given
+      (`check_known_rows`), and ValueError for other bad points.
     """
     geom = plan_geometry(params.config, get_sensor(sensor), mode, ratio)
     params, _ = prepare_model(params, geom)
     keys = scan_keys(key, [index])  # key None: the default key 0
-    return upsample_clouds(params, [points], geom, steps=steps, samples=samples, keys=keys)[0]
+    return upsample_clouds(params, [points], geom, steps=steps, samples=samples, keys=keys,
+                           min_known_fraction=min_known_fraction)[0]

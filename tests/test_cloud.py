@@ -201,3 +201,41 @@ def test_regression_model_in_a_batch_and_at_x2():
     assert geom2.ratio == 2
     up = cloud.upsample_clouds(params, [read_points(NUSCENES)], geom2)[0]
     assert up.num_generated > 0 and up.points.shape[0] == up.num_generated + read_points(NUSCENES).shape[0]
+
+
+# ------------------------------------------------------------------------------ scans too empty to upsample
+
+
+def _points_on_rows(pts, grid, r, offset):
+    """The points of ``pts`` whose pixel on ``grid`` lies on a row ``offset`` modulo ``r``."""
+    from lidarup_jax.geometry.projection import pixel_indices
+
+    rows, _, keep = pixel_indices(pts, grid)
+    return pts[keep & (rows % r == offset)]
+
+
+def test_scans_without_returns_on_the_kept_rows_are_refused(params):
+    """A real scan whose points lie on rows 2, 6, 10, ... only (none on the kept rows 0, 4, 8, ...)
+    and a 10-point scan are refused with EmptyScanError instead of becoming an invented scene; a
+    whole scan passes, and the rule is an argument."""
+    full = read_points(KITTI[0])
+    geom = cloud.plan_geometry(params.config, get_sensor("hdl64e"), "thin", 4)
+    off = _points_on_rows(full, geom.dense, 4, 2)
+    assert off.shape[0] > 10_000  # a real scan's worth of points, all on generated rows
+    with pytest.raises(cloud.EmptyScanError, match=r"only 0 of the 1,024 pixels on the kept rows 0, 4, 8, \.\.\. "):
+        cloud.upsample_points(params, off, sensor="hdl64e", mode="thin", ratio=4, steps=2)
+    ten = full[:: full.shape[0] // 10][:10]
+    for sensor, mode in (("hdl64e", "thin"), ("hdl32e", "sparse")):
+        with pytest.raises(cloud.EmptyScanError, match=r"at least 5% needed\): too few points to upsample"):
+            cloud.upsample_points(params, ten, sensor=sensor, mode=mode, steps=2)
+    p, _ = cloud.prepare_model(params, geom)
+    with pytest.raises(cloud.EmptyScanError, match="^scan 1 of 2: only 0 of"):  # a batch names the scan
+        cloud.upsample_clouds(p, [full, off], geom, steps=2)
+    cloud.check_known_rows(cloud.prepare_scan(full, geom), geom)  # a whole scan passes
+    assert cloud.MIN_KNOWN_FRACTION == 0.05
+    with pytest.raises(cloud.EmptyScanError):
+        cloud.check_known_rows(cloud.prepare_scan(full[:500], geom), geom, 0.9)
+    out = cloud.upsample_points(params, off, sensor="hdl64e", mode="thin", ratio=4, steps=2, min_known_fraction=0.0)
+    assert out.prepared.kept.shape[0] == 0 and out.num_generated > 0  # what the rule prevents: all invented
+    with pytest.raises(ValueError, match=r"min_known_fraction must lie in \[0, 1\]"):
+        cloud.check_known_rows(cloud.prepare_scan(full, geom), geom, 1.5)

@@ -28,9 +28,10 @@ from lidarup_jax.apps.common import (
     print_mae_summary,
     progress,
     say,
+    skip,
     write_cloud,
 )
-from lidarup_jax.cloud import scan_keys, upsample_clouds
+from lidarup_jax.cloud import EmptyScanError, check_known_rows, prepare_scan, scan_keys, upsample_clouds
 from lidarup_jax.io import recordings
 from lidarup_jax.io.captures import CaptureError, TruncatedCaptureError, capture_sensor, is_capture, read_capture
 from lidarup_jax.io.recordings import RecordingError, detect_kind, need_extra, upsample_recording
@@ -141,7 +142,7 @@ class _CaptureRun:
     def __init__(self, args, path: Path, sensor, out: Path, fmt: str, writer):
         self.args, self.path, self.sensor, self.out, self.fmt, self.writer = args, path, sensor, out, fmt, writer
         self.sink = None
-        self.written, self.maes, self.base_maes = 0, [], []
+        self.written, self.skipped, self.maes, self.base_maes = 0, 0, [], []
 
     def open(self) -> None:
         """Before a batch is upsampled: the recording (once), or the output folder."""
@@ -169,14 +170,33 @@ class _CaptureRun:
             say(f"{line}, t = {cap.timestamp:.6f} s", args.quiet)
 
 
+def _usable(run: _CaptureRun, batch, geom) -> list:
+    """The revolutions of ``batch`` with enough returns on the rows the model is given
+    (`lidarup_jax.cloud.check_known_rows`); each other one is named on stderr and counted."""
+    usable = []
+    for cap in batch:
+        try:
+            check_known_rows(prepare_scan(cap.points, geom), geom)
+        except EmptyScanError as exc:
+            skip(f"{run.path}#{cap.index}", exc)
+            run.skipped += 1
+            continue
+        usable.append(cap)
+    return usable
+
+
 def _upsample_revolutions(run: _CaptureRun, params, geom, meta, wanted) -> int:
-    """Upsample and write every revolution; the exit status (0, 1 truncated, 2 bad capture)."""
+    """Upsample and write every revolution; the exit status (0, 1 truncated or some revolution
+    skipped, 2 bad capture)."""
 
     args = run.args
     base_key = jax.random.key(args.seed)
     status = EXIT_OK
     try:
         for batch in _batches(read_capture(run.path, meta=meta, sensor=wanted), args.batch_size):
+            batch = _usable(run, batch, geom)
+            if not batch:
+                continue
             run.open()
             keys = scan_keys(base_key, [c.index for c in batch])
             clouds = upsample_clouds(params, [c.points for c in batch], geom, steps=args.steps, samples=args.samples or 1,
@@ -196,7 +216,7 @@ def _upsample_revolutions(run: _CaptureRun, params, geom, meta, wanted) -> int:
     finally:
         if run.sink is not None:  # every whole revolution read (also after a truncation) is kept
             run.sink.close()
-    return status
+    return EXIT_FILES_FAILED if status == EXIT_OK and run.skipped else status
 
 
 def upsample_capture_command(args) -> int:
@@ -204,7 +224,8 @@ def upsample_capture_command(args) -> int:
     upsampled and written as ``OUTDIR/<capture>_<index:06d>.<ext>`` (default ply, which holds
     the ``generated`` flag), or into one bag/MCAP when ``-o`` ends with .mcap/.bag (needs
     `lidarup_jax.io.recordings`). Exit status 0, 1 when the capture was truncated (the whole
-    revolutions are written), 2 for a bad capture or usage (nothing written)."""
+    revolutions are written) or a revolution had too few returns to upsample (named and
+    skipped), 2 for a bad capture or usage (nothing written)."""
     captures = [p for p in args.inputs if is_capture(p)]
     if len(captures) != len(args.inputs):
         raise CLIError("give either one capture (.pcap) or point-cloud files/folders, not both")

@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 
 from lidarup_jax.apps import common
-from lidarup_jax.cloud import Geometry, prepare_scan, scan_keys, upsample_clouds
+from lidarup_jax.cloud import Geometry, check_known_rows, prepare_scan, scan_keys, upsample_clouds
 from lidarup_jax.data.formats import PointCloudFormatError, detect_format, read_points
 from lidarup_jax.regression import is_regression_model
 
@@ -82,7 +82,7 @@ def _load_chunk(chunk, b0: int, geom: Geometry):
         t0 = time.perf_counter()
         try:
             pts = read_points(path)
-            prepare_scan(pts, geom)  # validates the points before they join a batch
+            check_known_rows(prepare_scan(pts, geom), geom)  # validates the points before they join a batch
         except (ValueError, OSError) as exc:
             common.skip(path, exc)
             failed += 1

@@ -202,6 +202,35 @@ def test_bad_files_are_skipped_and_the_others_complete(ckpt, tmp_path, capsys):
     assert "2 of 6 file(s) written" in stdout
 
 
+def test_scans_with_no_returns_on_the_kept_rows_are_refused(ckpt, tmp_path, capsys):
+    """A real KITTI scan whose points lie on rows 2, 6, 10, ... only, and a 10-point scan: each is
+    refused with one stderr line naming it and counted as failed (exit 1); a whole scan beside
+    them is still upsampled."""
+    full = read_points(KITTI[0])
+    grid = dataclasses.replace(get_sensor("hdl64e"),
+                               image_spec=dataclasses.replace(get_sensor("hdl64e").image_spec, width=64))
+    rows, _, keep = pixel_indices(full, grid)
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    write_points(inputs / "off_rows.bin", full[keep & (rows % 4 == 2)])
+    write_points(inputs / "ten.bin", full[:: full.shape[0] // 10][:10])
+    thin = ["--checkpoint", ckpt, "--mode", "thin", "--ratio", "4", *FAST]
+    rc, stdout, err = run(capsys, "upsample", inputs / "off_rows.bin", inputs / "ten.bin", "-o", tmp_path / "out", *thin)
+    assert rc == 1  # every input failed
+    lines = [l for l in err.splitlines() if l.strip()]
+    assert len(lines) == 2 and "Traceback" not in err, err
+    for line, name in zip(lines, ("off_rows.bin", "ten.bin")):
+        assert line.startswith(f"lidarup: skipped {inputs / name}: only ") and "too few points to upsample" in line
+    assert "on the kept rows 0, 4, 8, ..." in lines[0] and "only 0 of the 1,024 pixels" in lines[0]
+    assert "0 of 2 file(s) written" in stdout
+    assert not [p for p in (tmp_path / "out").rglob("*") if p.is_file()]
+    shutil.copy(KITTI[0], inputs / "whole.bin")
+    rc, stdout, err = run(capsys, "upsample", inputs, "-o", tmp_path / "out2", *thin)
+    assert rc == 1 and err.count("skipped") == 2
+    assert sorted(p.name for p in (tmp_path / "out2").iterdir()) == ["whole.bin"]
+    assert "1 of 3 file(s) written" in stdout
+
+
 @pytest.mark.parametrize(
     "extra, needles",
     [

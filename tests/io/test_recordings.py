@@ -91,12 +91,14 @@ def string(ts, i):
     return ts.types["std_msgs/msg/String"](data=f"hello {i}")
 
 
-def _messages(ts, ros1, drop_x_at=None):
-    """[(topic, type, receive time ns, message)] in time order: a cloud and a string per step."""
+def _messages(ts, ros1, drop_x_at=None, ten_points_at=None):
+    """[(topic, type, receive time ns, message)] in time order: a cloud and a string per step
+    (cloud ``drop_x_at`` without its x field, cloud ``ten_points_at`` with 10 points only)."""
     out = []
     for i, s in enumerate(scans()):
         t = T0 + i * 100_000_000 + 5_000_000  # received 5 ms after the stamp
         drop = ("x",) if i == drop_x_at else ()
+        s = s[:: s.shape[0] // 10][:10] if i == ten_points_at else s
         out.append((TOPIC, PC2, t, pointcloud2(ts, s, i, ros1=ros1, drop=drop)))
         out.append((OTHER, "std_msgs/msg/String", t + 1000, string(ts, i)))
     return out
@@ -353,6 +355,16 @@ def test_message_without_x_is_named(ckpt, cache, tmp_path, capsys):
     assert "message 1 of /velodyne_points" in err and "no x field" in err and "1532402927.747951000" in err
     got = read_back(out, "mcap")
     assert len(got[TOPIC]) == N_MSG and len(got[TOPIC + "_dense"]) == N_MSG - 1
+
+
+def test_message_with_too_few_points_is_named_and_copied(ckpt, cache, tmp_path, capsys):
+    inp = write_mcap(tmp_path / "run.mcap", ten_points_at=1)
+    out = tmp_path / "dense.mcap"
+    assert run(inp, out, ckpt, cache) == 1
+    err = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert len(err) == 1 and "message 1 of /velodyne_points" in err[0] and "too few points to upsample" in err[0]
+    got = read_back(out, "mcap")
+    assert len(got[TOPIC]) == N_MSG and len(got[TOPIC + "_dense"]) == N_MSG - 1  # copied, not upsampled
 
 
 def test_output_kind_must_match(ckpt, cache, tmp_path, capsys):

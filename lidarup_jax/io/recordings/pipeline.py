@@ -16,7 +16,7 @@ from typing import Callable, Optional
 import jax
 
 from lidarup_jax.checks import positive_int
-from lidarup_jax.cloud import scan_keys, upsample_clouds
+from lidarup_jax.cloud import check_known_rows, prepare_scan, scan_keys, upsample_clouds
 from lidarup_jax.io.recordings.kinds import (
     POINTCLOUD2,
     RecordingError,
@@ -132,7 +132,9 @@ class _Stream:
             raise ValueError("no finite points")
         geom = self.job.geom
         h = geom.input.image_spec.height if geom.mode == "sparse" else geom.height
-        return cp, (rows_from_ring(cp.ring, cp.points, h) if cp.ring is not None else None)
+        rows = rows_from_ring(cp.ring, cp.points, h) if cp.ring is not None else None
+        check_known_rows(prepare_scan(cp.points, geom, rows), geom)  # too few returns: named, copied as it is
+        return cp, rows
 
     def add(self, conn, t, raw, extra) -> None:
         """Take one record of the input; upsample and write when a batch is full."""
