@@ -102,10 +102,13 @@ def loss_weight(logsnr, gamma: float | None, prediction: str = "eps"):
     * ``"v"``: (min(SNR, gamma) + 1) / (SNR + 1), i.e. 1 for SNR <= gamma and
       (gamma + 1) sigmoid(-lambda) above — in clean-image terms min(SNR, gamma) + 1, so the
       low-SNR clean-image estimate (the first sampling step) is trained too.
+    * ``"x0"``: ones — the clean-image error counts alike at every noise level.
     `gamma=None`: ones (the unweighted objective of that parameterisation).
     """
     if prediction == "eps":
         return min_snr_weight(logsnr, gamma)
+    if prediction == "x0":
+        return jnp.ones_like(jnp.asarray(logsnr, jnp.float32))
     if prediction != "v":
         raise ValueError(f"unknown prediction {prediction!r}")
     logsnr = jnp.asarray(logsnr, jnp.float32)
@@ -121,13 +124,32 @@ def v_target(x0, noise, logsnr):
 
 
 def eps_from_output(output, x_t, logsnr, prediction: str = "eps"):
-    """The noise estimate from the network output: itself for "eps", sigma x_t + alpha v for "v"."""
+    """The noise estimate from the network output: itself for "eps", sigma x_t + alpha v for
+    "v", (x_t - alpha x0_hat) / sigma for "x0" (the network outputs the clean image)."""
     if prediction == "eps":
         return output
+    alpha, sigma = alpha_sigma(logsnr)
+    if prediction == "x0":
+        return (x_t - expand_to(alpha, x_t) * output) / expand_to(sigma, x_t)
     if prediction != "v":
         raise ValueError(f"unknown prediction {prediction!r}")
-    alpha, sigma = alpha_sigma(logsnr)
     return expand_to(sigma, x_t) * x_t + expand_to(alpha, x_t) * output
+
+
+def x0_from_output(output, x_t, logsnr, prediction: str = "eps", clip=False):
+    """The clean-image estimate x0_hat from the network output (shapes (B, H, W, C), logsnr
+    (B,)): the output itself for "x0", alpha x_t - sigma v for "v", (x_t - sigma eps) / alpha
+    for "eps"; ``clip`` as in `predict_x0`."""
+    if prediction == "x0":
+        x0 = output
+    elif prediction == "v":
+        alpha, sigma = alpha_sigma(logsnr)
+        x0 = expand_to(alpha, x_t) * x_t - expand_to(sigma, x_t) * output
+    else:
+        return predict_x0(x_t, logsnr, eps_from_output(output, x_t, logsnr, prediction), clip)
+    if isinstance(clip, tuple):
+        return jnp.clip(x0, clip[0], clip[1])
+    return jnp.clip(x0, -1.0, 1.0) if clip else x0
 
 
 def predict_x0(x_t, logsnr_t, eps_hat, clip=True):

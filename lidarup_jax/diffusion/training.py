@@ -29,7 +29,7 @@ from flax import struct
 
 from lidarup_jax.diffusion import schedule as diffusion
 from lidarup_jax.diffusion.masks import sample_masks
-from lidarup_jax.diffusion.prior import compute_prior, residual
+from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
 from lidarup_jax.geometry.projection import validity_threshold
 from lidarup_jax.model.config import Config, TrainConfig
 from lidarup_jax.model.denoiser import denoise, init_params
@@ -40,8 +40,10 @@ __all__ = [
     "learning_rate_schedule",
     "make_optimizer",
     "init_train_state",
+    "depth_metres",
     "masked_loss",
     "random_azimuth_crop",
+    "draw_times",
     "draw_training_inputs",
     "diffusion_loss",
     "loss_and_metrics",
@@ -52,6 +54,7 @@ __all__ = [
 ]
 
 LOSS_EPS = 1e-8  # added to the per-sample masked-pixel count, as in the authors' code
+L1_DEPTH_SCALE_M = 10.0  # the l1_x0 objective's depth error is in units of 10 m (as the regression model's)
 
 # ema-pytorch 0.3.0 (pinned by the Fast-LiDAR fork) warm-up constants: inv_gamma, power, min_value
 EMA_INV_GAMMA = 1.0
@@ -144,6 +147,32 @@ def _masked_loss_parts(output, target, loss_mask, logsnr, cfg: Config):
     return loss, per_sample, weight
 
 
+def depth_metres(depth, spec):
+    """Normalised depth (B, H, W) -> metres, smooth: (max + 1)^((v + 1) / 2) - 1 (0 m at the
+    invalid marker -1, where the depth MAE counts an empty pixel)."""
+    return jnp.power(jnp.float32(spec.max_depth + 1.0), (depth + 1.0) * 0.5) - 1.0
+
+
+def _l1_x0_loss_parts(output, x_t, images, prior, loss_mask, logsnr, cfg: Config):
+    """The ``objective="l1_x0"`` loss: (loss (), per_sample (B,), weight (B,) of ones).
+
+    The clean-image estimate (clipped so that prior + x0_hat stays in [-1, 1]) composed with
+    the prior is compared with ``images`` (B, H, W, 2) on the (B, H, W) ``loss_mask``: depth
+    error in metres / L1_DEPTH_SCALE_M plus half the reflectance error ([0, 1] scale), summed
+    per pixel and averaged over each sample's masked pixels.
+    """
+    if loss_mask.ndim != 3:
+        raise ValueError("l1_x0 objective: needs a (B, H, W) pixel loss mask (a conditional config)")
+    x0_hat = diffusion.x0_from_output(output.astype(jnp.float32), x_t, logsnr, cfg.diffusion.prediction,
+                                      residual_clip(prior, True))  # fmt: skip
+    pred = compose(x0_hat, prior)
+    depth_err = jnp.abs(depth_metres(pred[..., 0], cfg.image) - depth_metres(images[..., 0], cfg.image))
+    err = depth_err / L1_DEPTH_SCALE_M + 0.5 * jnp.abs(pred[..., 1] - images[..., 1])
+    per_sample = jnp.sum(err * loss_mask, axis=(1, 2)) / (jnp.sum(loss_mask, axis=(1, 2)) + LOSS_EPS)
+    weight = jnp.ones_like(per_sample)
+    return jnp.mean(per_sample), per_sample, weight
+
+
 def masked_loss(output, target, loss_mask, logsnr, cfg: Config):
     """Weighted squared error of the network output over the masked pixels.
 
@@ -178,6 +207,17 @@ def random_azimuth_crop(key, images, coords, crop_width: int):
     return jnp.take(images, cols, axis=2), jnp.take(coords, cols, axis=1)
 
 
+def draw_times(key, batch: int, cfg: TrainConfig):
+    """(batch,) diffusion times: uniform in [0, 1), except that a ``cfg.high_noise_fraction``
+    share of them (each sample independently) is t = 1, the pure-noise end where the network
+    must predict the clean image from the condition alone (the first sampling step)."""
+    if cfg.high_noise_fraction <= 0.0:  # the draw of the releases before this option, bit for bit
+        return jax.random.uniform(key, (batch,))
+    k_u, k_high = jax.random.split(key)
+    t = jax.random.uniform(k_u, (batch,))
+    return jnp.where(jax.random.uniform(k_high, (batch,)) < cfg.high_noise_fraction, 1.0, t)
+
+
 def draw_training_inputs(key, images, coords, config: Config):
     """Every random draw of one training step: crop, mask, diffusion time and noise.
 
@@ -195,7 +235,7 @@ def draw_training_inputs(key, images, coords, config: Config):
     if crop is not None and crop < images.shape[2]:
         images, coords = random_azimuth_crop(k_crop, images, coords, crop)
     batch, height, width, _ = images.shape
-    t = jax.random.uniform(k_t, (batch,))
+    t = draw_times(k_t, batch, config.train)
     noise = jax.random.normal(k_noise, images.shape, jnp.float32)
     if config.masks.unconditional:
         mask = jnp.ones((batch, height, width), jnp.float32)
@@ -240,8 +280,14 @@ def diffusion_loss(weights, coords, config: Config, images, mask, t, noise):
     x_t = jnp.where(mask[..., None] > 0.5, diffusion.q_sample(x0, logsnr, noise), x0)
     params = ModelParams(weights=weights, coords=coords, config=cfg)
     output = denoise(params, x_t, logsnr, prior=prior)
-    target = noise if cfg.diffusion.prediction == "eps" else diffusion.v_target(x0, noise, logsnr)
-    loss, per_sample, weight = _masked_loss_parts(output, target, loss_mask, logsnr, cfg)
+    if cfg.train.objective == "l1_x0":
+        target = x0
+        loss, per_sample, weight = _l1_x0_loss_parts(output, x_t, images, prior, loss_mask, logsnr, cfg)
+    else:
+        target = noise if cfg.diffusion.prediction == "eps" else diffusion.v_target(x0, noise, logsnr)
+        if cfg.diffusion.prediction == "x0":
+            target = x0
+        loss, per_sample, weight = _masked_loss_parts(output, target, loss_mask, logsnr, cfg)
     aux = {"logsnr": logsnr, "x0": x0, "prior": prior, "x_t": x_t, "output": output, "target": target,
            "loss_mask": loss_mask, "per_sample": per_sample, "weight": weight}
     return loss, aux

@@ -60,11 +60,11 @@ from lidarup_jax.evaluation import EvalSettings, baselines, evaluate, sample_our
 from lidarup_jax.fitting import parallel
 from lidarup_jax.fitting.metrics_log import MetricsWriter
 from lidarup_jax.geometry.projection import keep_rows, thin_rows
-from lidarup_jax.model.checkpoint import TrainCheckpointer, restore_params
+from lidarup_jax.model.checkpoint import TrainCheckpointer, default_checkpoint_path, restore_params
 from lidarup_jax.model.config import Config
 from lidarup_jax.model.params import ModelParams
 
-__all__ = ["FitOptions", "fit", "with_train_overrides", "adapt_init_weights", "training_files", "file_records"]
+__all__ = ["FitOptions", "fit", "sigterm_flag", "with_train_overrides", "adapt_init_weights", "training_files", "file_records"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,7 +181,7 @@ def adapt_init_weights(config: Config, params: ModelParams, name: str = "init_fr
 
 
 @contextlib.contextmanager
-def _sigterm_flag(enabled: bool) -> Iterator[dict]:
+def sigterm_flag(enabled: bool) -> Iterator[dict]:
     """Yield {"signal": None}; while inside, a SIGTERM sets it instead of killing the process."""
     flag = {"signal": None}
     if not enabled or threading.current_thread() is not threading.main_thread():
@@ -210,28 +210,48 @@ def _sample_panel(params: ModelParams, image: np.ndarray, steps: int, seed: int)
     return viz.range_image_panel(panels, params.config.image)
 
 
+def _shipped_score(params: ModelParams, held_out, settings: EvalSettings, steps: int, log) -> Optional[dict]:
+    """The shipped default model's masked score on the same scans (None when it is missing or
+    made for another image geometry)."""
+    try:
+        shipped = restore_params(default_checkpoint_path())
+    except (FileNotFoundError, ValueError) as exc:
+        log(f"(no shipped model to compare with: {exc})")
+        return None
+    if shipped.config.image != params.config.image:
+        return None
+    out = evaluate(held_out, dataclasses.replace(settings, methods=("ours",)), params=shipped, progress=False, log=log)
+    return out.results["methods"][f"ours@{steps}"]["masked"]
+
+
 def _final_score(params: ModelParams, held_out, scans: int, steps: int, seed: int, log) -> dict:
-    """Masked-protocol errors of the model and of bilinear interpolation (`evaluation.evaluate`)
-    on the first `scans` held-out scans, at the config's ``eval_ratio``."""
+    """Masked-protocol errors of the model, of bilinear interpolation, of validity-aware linear
+    interpolation (``fill``) and of the shipped default model (`evaluation.evaluate`) on the
+    first `scans` held-out scans, at the config's ``eval_ratio``."""
     n = min(scans, len(held_out))
     ratio = params.config.eval_ratio
     settings = EvalSettings(  # batch 1: the sample panels' compiled sampler serves
-        ratio=ratio, methods=("bilinear", "ours"), steps=(steps,), seed=seed, batch_size=1,
+        ratio=ratio, methods=("bilinear", "fill", "ours"), steps=(steps,), seed=seed, batch_size=1,
         point_metrics=False, max_scans=n, example_scans=0,
     )  # fmt: skip
     t0 = time.perf_counter()
     out = evaluate(held_out, settings, params=params, progress=False, log=log)
     seconds = time.perf_counter() - t0
     methods = out.results["methods"]
-    ours, bil = methods[f"ours@{steps}"]["masked"], methods["bilinear"]["masked"]
+    ours, bil, fill = methods[f"ours@{steps}"]["masked"], methods["bilinear"]["masked"], methods["fill"]["masked"]
+    shipped = _shipped_score(params, held_out, settings, steps, log)
     n = out.results["meta"]["num_scans"]
-    log(
-        f"{ratio}x upsampling on {n} held-out scans (protocol 'masked', {steps} steps, {seconds:.1f} s): "
-        f"depth MAE ours {ours['depth_mae_m']:.3f} m vs bilinear {bil['depth_mae_m']:.3f} m "
-        f"(ratio {ours['depth_mae_m'] / max(bil['depth_mae_m'], 1e-12):.2f}); "
-        f"reflectance MAE ours {ours['reflectance_mae']:.4f} vs bilinear {bil['reflectance_mae']:.4f}"
-    )
-    return {"ours": ours, "bilinear": bil, "scans": n, "steps": steps, "ratio": ratio, "protocol": "masked"}
+    mae = ours["depth_mae_m"]
+
+    def versus(name, other):
+        return f"{name} {other['depth_mae_m']:.3f} m (ours {mae / max(other['depth_mae_m'], 1e-12):.2f}x it)"
+
+    log(f"{ratio}x upsampling on {n} held-out scans (protocol 'masked', {steps} steps, {seconds:.1f} s): depth MAE ours "
+        f"{mae:.3f} m vs " + ", ".join([versus("bilinear", bil), versus("fill (validity-aware linear)", fill)]
+                                        + ([versus("the shipped model", shipped)] if shipped else []))
+        + f"; reflectance MAE ours {ours['reflectance_mae']:.4f} vs bilinear {bil['reflectance_mae']:.4f}")  # fmt: skip
+    return {"ours": ours, "bilinear": bil, "fill": fill, "shipped": shipped, "scans": n, "steps": steps, "ratio": ratio,
+            "protocol": "masked"}  # fmt: skip
 
 
 def _restore(state, iterator, ckpt, log):
@@ -395,7 +415,7 @@ def _train(state, iterator, tc, workdir: Path, mesh, options: FitOptions, panel,
         state = parallel.place_state(state, mesh)
         bar_kwargs = dict(dynamic_ncols=True, file=sys.stdout, disable=not (main_process and options.progress),
                           mininterval=1.0 if sys.stdout.isatty() else 15.0)  # fmt: skip
-        with _sigterm_flag(options.handle_sigterm) as stop:
+        with sigterm_flag(options.handle_sigterm) as stop:
             state, losses, step_times = _train_loop(
                 state, start_step, step_fn=parallel.jit_sharded_train_step(train_step, state, mesh), iterator=iterator,
                 mesh=mesh, tc=tc, ckpt=ckpt, writer=writer, stop=stop,

@@ -8,9 +8,11 @@ Named configurations (``load_config(name)``):
 * ``"a"`` … ``"j"`` — the paper's Table I (R2DM config H network at 64×1024, trained with
   the listed mask families; evaluation is 4× upsampling unless stated).
 * ``"tiny"`` — a CPU-sized network of the same structure that trains at native 64-row
-  resolution on azimuth crops and runs at full 64×1024 width; the shipped model's recipe: a
-  residual model on the ``column_fill`` prior, v-prediction, ray drop out of the loss, DDIM
-  (docs/QUALITY.md measures each).
+  resolution on azimuth crops and runs at full 64×1024 width: a residual model on the
+  ``column_fill`` prior, x0-prediction with the L1 objective (so the untrained model samples
+  the prior), ray drop out of the loss, DDIM (docs/QUALITY.md measures each; the shipped
+  model of 2026-12 was trained with v-prediction and the squared error: its own stored config
+  says so).
 * ``"r2dm"`` — R2DM's unconditional model (loss over every pixel, as R2DM; see
   ``TrainConfig.unconditional_loss``), for the RePaint baseline.
 """
@@ -125,6 +127,9 @@ class ModelConfig:
         image - prior (a residual model; our CPU default, see docs/QUALITY.md).
       temb_channels: width of the time-embedding MLP (R2DM's ``temb_channels``); None means
         R2DM's default 4 * base_channels (see `time_embedding_channels`).
+      conv_kernels: "auto" (the CPU conv kernels of `lidarup_jax.model.cpu_conv` on CPU backends,
+        XLA's conv elsewhere) or "xla" (XLA's plain convolution and autodiff everywhere; the same
+        parameters, and outputs equal up to float32 rounding).
     """
 
     data_channels: int = 2
@@ -141,6 +146,7 @@ class ModelConfig:
     compute_dtype: str = "float32"
     prior: str = "none"
     temb_channels: Optional[int] = None
+    conv_kernels: str = "auto"
 
     def __post_init__(self):
         if isinstance(self.num_res_blocks, list):  # e.g. from JSON: keep the config hashable
@@ -158,7 +164,7 @@ class ModelConfig:
         if self.temb_channels is not None:
             positive_int(self.temb_channels, "temb_channels (or None)", where="ModelConfig")
         _check_choices(self, prior=("none", "column_fill"), coord_encoding=("fourier", "none"),
-                       compute_dtype=("float32", "bfloat16"))  # fmt: skip
+                       compute_dtype=("float32", "bfloat16"), conv_kernels=("auto", "xla"))  # fmt: skip
         if len(self.attention_levels) != len(self.channel_multipliers):
             raise ValueError("ModelConfig: attention_levels needs one entry per channel multiplier")
         widths = [self.base_channels] + [self.base_channels * m for m in self.channel_multipliers]
@@ -214,7 +220,9 @@ class DiffusionConfig:
         (v = alpha * eps - sigma * x0, Salimans & Ho 2022), whose clean-image estimate stays
         bounded at low SNR, so few-step sampling starts from a sensible x0; with "v" the loss
         is the v error weighted by (min(SNR, gamma) + 1) / (SNR + 1) (see
-        `lidarup_jax.diffusion.schedule.loss_weight`).
+        `lidarup_jax.diffusion.schedule.loss_weight`); or "x0" (the clean image itself; with a
+        residual model whose last layer starts at zero, the untrained model samples the prior, up
+        to sigma(logsnr_max) times the last step's noise estimate).
     """
 
     logsnr_min: float = -15.0
@@ -227,7 +235,7 @@ class DiffusionConfig:
     prediction: str = "eps"
 
     def __post_init__(self):
-        _check_choices(self, prediction=("eps", "v"), weight_mode=("batch_mean", "per_sample"),
+        _check_choices(self, prediction=("eps", "v", "x0"), weight_mode=("batch_mean", "per_sample"),
                        sampler=("ancestral", "ddim"))  # fmt: skip
         if not self.logsnr_min < self.logsnr_max:
             raise ValueError("DiffusionConfig: logsnr_min must be below logsnr_max")
@@ -335,6 +343,15 @@ class TrainConfig:
         so a residual model learns to complete surfaces instead of sampling random drop-outs,
         which the ``masked`` protocol scores as 0 m points; pixels the prior leaves invalid
         (no valid known neighbour in the column, e.g. sky) stay invalid. Needs a prior.
+      objective: "mse" (the squared error of the network output, weighted per
+        `lidarup_jax.diffusion.schedule.loss_weight`: the paper's objective) or "l1_x0" (the
+        absolute error of the clean-image estimate composed with the prior, depth in metres /
+        ``L1_DEPTH_SCALE_M`` plus half the reflectance error, uniform over noise levels: the
+        median, which the depth MAE rewards, instead of the mean; a truth without a return
+        counts as 0 m unless ``ignore_ray_drop``).
+      high_noise_fraction: the share of training samples drawn at t = 1 (pure noise) instead
+        of uniformly in [0, 1): the first sampling step's clean-image estimate, which decides
+        most of an x0-L1 model's accuracy, then gets more of the training signal.
     """
 
     batch_size: int = 8
@@ -357,6 +374,8 @@ class TrainConfig:
     ignore_ray_drop: bool = False
     ema_schedule: str = "ema_pytorch"
     unconditional_loss: str = "all"
+    objective: str = "mse"
+    high_noise_fraction: float = 0.0
 
     def __post_init__(self):
         for name, minimum in (("batch_size", 1), ("total_steps", 1), ("warmup_steps", 0), ("ema_every", 1), ("ema_start", 0)):
@@ -364,7 +383,9 @@ class TrainConfig:
         _check_choices(self, ema_schedule=("ema_pytorch", "constant"))
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"TrainConfig: ema_decay must be in [0, 1), got {self.ema_decay}")
-        _check_choices(self, unconditional_loss=("all", "valid"))
+        _check_choices(self, unconditional_loss=("all", "valid"), objective=("mse", "l1_x0"))
+        if not 0.0 <= self.high_noise_fraction <= 1.0:
+            raise ValueError(f"TrainConfig: high_noise_fraction must lie in [0, 1], got {self.high_noise_fraction}")
         if isinstance(self.augment, list):  # e.g. from JSON: keep the config hashable
             object.__setattr__(self, "augment", tuple(self.augment))
         if isinstance(self.augment, str) or any(a not in AUGMENTATIONS for a in self.augment):
@@ -424,10 +445,13 @@ def _tiny() -> Config:
             num_heads=4,
             prior="column_fill",
         ),
-        diffusion=DiffusionConfig(prediction="v", sampler="ddim"),
+        # x0 prediction with the L1 objective (issue 29's recipe trials): the residual starts at 0,
+        # so the untrained model samples `fill`, and training moves it toward the median truth
+        diffusion=DiffusionConfig(prediction="x0", sampler="ddim"),
         train=TrainConfig(
+            objective="l1_x0",
             batch_size=8,
-            learning_rate=1e-3,
+            learning_rate=2e-3,
             warmup_steps=50,
             total_steps=200,  # the README main job: a few CPU minutes; the shipped recipe passes --steps 4500
             ema_decay=0.99,

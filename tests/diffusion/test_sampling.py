@@ -333,3 +333,23 @@ def test_samplers_transform_the_wide_kernels_once_outside_the_loop():
     out = np.asarray(inpaint(params, dense, mask, keys))
     assert np.isfinite(out).all()
     np.testing.assert_array_equal(out[:, ::4], np.asarray(dense)[:, ::4])
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ancestral"])
+def test_untrained_x0_residual_model_samples_its_prior(sampler):
+    """An x0-predicting residual model starts as its prior: its zero-initialised last layer
+    outputs a residual of 0 at every step, so the sample is fill up to what the last step to
+    log-SNR 15 leaves: sigma(15) ~ 5.5e-4 times its noise (estimate)."""
+    import dataclasses
+
+    from lidarup_jax.diffusion.prior import column_fill
+
+    cfg = micro_config("c")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, prior="column_fill"),
+                              diffusion=dataclasses.replace(cfg.diffusion, prediction="x0", sampler=sampler))
+    params = init_params(cfg, jax.random.key(0))
+    dense = jax.random.uniform(jax.random.key(4), (2, 16, 64, 2), minval=-0.5, maxval=0.9)
+    mask = jnp.broadcast_to((jnp.arange(16) % 4 != 0)[None, :, None], (2, 16, 64)).astype(jnp.float32)
+    out = sampling.inpaint(params, dense, mask, steps=4, key=jax.random.key(1))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(column_fill(dense, mask, cfg.image)), atol=3e-3)
+    assert not np.allclose(np.asarray(out), np.asarray(dense), atol=1e-2)  # the generated rows are fill, not the truth

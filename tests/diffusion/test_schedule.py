@@ -125,3 +125,20 @@ def test_v_prediction_round_trip_and_weight():
     np.testing.assert_array_equal(np.asarray(diffusion.loss_weight(lams, g, "eps")), np.asarray(diffusion.min_snr_weight(lams, g)))
     with pytest.raises(ValueError, match="unknown prediction"):
         diffusion.loss_weight(lams, g, "x0")
+
+
+def test_x0_prediction_round_trip_and_weight():
+    """An "x0" network's output is the clean image: eps from it and x0 back agree."""
+    key = jax.random.key(3)
+    x0 = jax.random.uniform(key, (2, 4, 5, 2), minval=-1.0, maxval=1.0)
+    eps = jax.random.normal(jax.random.fold_in(key, 1), x0.shape)
+    lam = jnp.array([-3.0, 4.0])
+    x_t = diffusion.q_sample(x0, lam, eps)
+    np.testing.assert_allclose(diffusion.eps_from_output(x0, x_t, lam, "x0"), eps, atol=2e-5)
+    np.testing.assert_allclose(diffusion.x0_from_output(x0, x_t, lam, "x0"), x0, atol=0)
+    v = diffusion.v_target(x0, eps, lam)
+    np.testing.assert_allclose(diffusion.x0_from_output(v, x_t, lam, "v"), x0, atol=2e-5)
+    np.testing.assert_allclose(diffusion.x0_from_output(eps, x_t, lam, "eps"), x0, atol=1e-4)
+    np.testing.assert_array_equal(diffusion.loss_weight(lam, 5.0, "x0"), np.ones(2))
+    clipped = diffusion.x0_from_output(x0 * 3.0, x_t, lam, "x0", clip=True)
+    assert float(jnp.max(jnp.abs(clipped))) <= 1.0

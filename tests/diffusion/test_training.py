@@ -366,3 +366,66 @@ def test_ignore_ray_drop_takes_invalid_truth_out_of_the_loss():
     assert loss(False, images) != loss(False, other)
     with pytest.raises(ValueError, match="ignore_ray_drop needs a prior"):
         micro_config("c", ignore_ray_drop=True)
+
+
+def _l1_config():
+    cfg = micro_config("c")
+    return dataclasses.replace(
+        cfg,
+        model=dataclasses.replace(cfg.model, prior="column_fill"),
+        diffusion=dataclasses.replace(cfg.diffusion, prediction="x0"),
+        train=dataclasses.replace(cfg.train, objective="l1_x0", ignore_ray_drop=True),
+    )
+
+
+def test_l1_x0_objective_is_the_metric_error_of_the_composed_estimate():
+    """With a zero-initialised last layer the x0 model's estimate is the prior: its loss is
+    fill's L1 error (metres / 10 plus half the reflectance error) on valid generated pixels."""
+    from lidarup_jax.diffusion.prior import column_fill
+    from lidarup_jax.model.denoiser import init_params
+
+    cfg = _l1_config()
+    params = init_params(cfg, jax.random.key(0))
+    key = jax.random.key(1)
+    depth = jax.random.uniform(key, (2, 16, 64), minval=-0.2, maxval=0.9)
+    depth = jnp.where(jax.random.bernoulli(jax.random.fold_in(key, 1), 0.1, depth.shape), -1.0, depth)  # ray drop
+    images = jnp.stack([depth, jnp.full_like(depth, 0.3)], axis=-1)
+    mask = jnp.broadcast_to((jnp.arange(16) % 4 != 0)[None, :, None], (2, 16, 64)).astype(jnp.float32)
+    t = jnp.array([0.2, 0.9])
+    noise = jax.random.normal(jax.random.fold_in(key, 2), images.shape)
+    loss, aux = training.diffusion_loss(params.weights, params.coords, cfg, images, mask, t, noise)
+    fill = column_fill(images, mask, cfg.image)
+    metres = lambda d: training.depth_metres(d, cfg.image)  # noqa: E731
+    err = jnp.abs(metres(fill[..., 0]) - metres(images[..., 0])) / training.L1_DEPTH_SCALE_M + 0.5 * jnp.abs(fill[..., 1] - images[..., 1])
+    w = mask * (images[..., 0] > -1.0 + 1e-6)
+    expected = jnp.mean(jnp.sum(err * w, axis=(1, 2)) / jnp.sum(w, axis=(1, 2)))
+    np.testing.assert_allclose(float(loss), float(expected), rtol=1e-5)
+    np.testing.assert_array_equal(aux["weight"], np.ones(2))
+    # the loss has a gradient (the zero-initialised layer is trained)
+    grads = jax.grad(lambda w_: training.diffusion_loss(w_, params.coords, cfg, images, mask, t, noise)[0])(params.weights)
+    assert float(sum(jnp.sum(jnp.abs(g)) for g in jax.tree_util.tree_leaves(grads))) > 0.0
+
+
+def test_l1_x0_objective_rejects_an_unconditional_config():
+    cfg = micro_config("r2dm", objective="l1_x0")
+    from lidarup_jax.model.denoiser import init_params
+
+    params = init_params(cfg, jax.random.key(0))
+    images = jnp.zeros((1, 16, 64, 2))
+    with pytest.raises(ValueError, match="pixel loss mask"):
+        training.diffusion_loss(params.weights, params.coords, cfg, images, jnp.ones((1, 16, 64)), jnp.array([0.5]), images)
+
+
+def test_unknown_objective_is_refused():
+    with pytest.raises(ValueError, match="objective"):
+        TrainConfig(objective="l2")
+
+
+def test_high_noise_fraction_puts_that_share_of_times_at_one():
+    cfg = TrainConfig(high_noise_fraction=0.5)
+    t = np.asarray(training.draw_times(jax.random.key(0), 4000, cfg))
+    assert 0.45 < np.mean(t == 1.0) < 0.55 and np.all((t >= 0) & (t <= 1))
+    plain = np.asarray(training.draw_times(jax.random.key(0), 4000, TrainConfig()))
+    assert np.all(plain < 1.0) and abs(plain.mean() - 0.5) < 0.02
+    with pytest.raises(ValueError, match="high_noise_fraction"):
+        TrainConfig(high_noise_fraction=1.5)

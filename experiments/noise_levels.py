@@ -1,0 +1,110 @@
+"""Plot diffusion models' one-pass x̂0 error against noise level, beside fill and the regression.
+
+    python -m experiments.noise_levels --data-dir data/real \\
+        --model shipped=lidarup_jax/assets/default_model --model x0l1=campaigns/x0l1/best
+
+writes ``docs/noise_levels.md`` (the table) and ``docs/figures/x0_error_vs_noise.png``: masked
+depth MAE [m] on the validation part (4×, row offset 0) of prior + x̂0 at each log-SNR λ
+(`lidarup_jax.evaluation.noise_levels`), with `fill` (the prior alone, a residual of zero) and
+the shipped regression model (one pass, never dropping) as horizontal lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from lidarup_jax import regression  # noqa: E402
+from lidarup_jax.data.parts import load_part  # noqa: E402
+from lidarup_jax.diffusion.prior import column_fill  # noqa: E402
+from lidarup_jax.evaluation.noise_levels import masked_depth_mae_m, x0_error_by_noise  # noqa: E402
+from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params  # noqa: E402
+
+LOGSNRS = (-10.0, -5.0, -2.0, 0.0, 2.0, 5.0, 8.0, 12.0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.noise_levels", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data-dir", default="data/real", help="the gathered real scans (python -m experiments.gather_real)")
+    p.add_argument("--part", default="val", choices=("train", "val"), help="split part scored (never test)")
+    p.add_argument("--model", action="append", default=[], metavar="NAME=CHECKPOINT",
+                   help="a diffusion model to plot (repeatable); default: the shipped one")  # fmt: skip
+    p.add_argument("--out", default="docs/noise_levels.md")
+    return p
+
+
+def _models(specs):
+    specs = specs or [f"shipped={default_checkpoint_path()}"]
+    out = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep:
+            raise ValueError(f"--model {spec!r}: expected NAME=CHECKPOINT")
+        out[name] = restore_params(path)
+    return out
+
+
+def measure(models: dict, images, mask) -> dict:
+    """{name: {λ: MAE}} for each diffusion model, plus the flat ``fill`` and ``regression``."""
+    spec = next(iter(models.values())).config.image
+    rows = {name: x0_error_by_noise(p, images, mask, LOGSNRS, jax.random.key(0)) for name, p in models.items()}
+    fill = masked_depth_mae_m(column_fill(images, mask, spec), images, mask, spec)
+    reg = restore_params(default_checkpoint_path(model="regression"))
+    keep = regression.predict_readings(reg, images, mask, (0.0,), regression.RegressionSettings())[0]
+    return {"models": rows, "fill": fill, "regression": masked_depth_mae_m(keep, images, mask, spec)}
+
+
+def write(results: dict, out: Path, part: str, n_scans: int) -> None:
+    fig_path = out.parent / "figures" / "x0_error_vs_noise.png"
+    fig_path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 3.6), constrained_layout=True)
+    for name, errs in results["models"].items():
+        ax.plot(list(errs), list(errs.values()), marker="o", label=f"{name}: prior + x̂0")
+    ax.axhline(results["fill"], color="k", ls="--", label="fill (residual 0)")
+    ax.axhline(results["regression"], color="tab:green", ls=":", label="regression (one pass)")
+    ax.set_xlabel("log-SNR λ (right: less noise)")
+    ax.set_ylabel(f"masked depth MAE on {part} [m]")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.savefig(fig_path, dpi=110)
+    plt.close(fig)
+    head = "| model | " + " | ".join(f"λ = {lam:g}" for lam in LOGSNRS) + " |"
+    lines = ["# x̂0 error against noise level", "",
+             f"Made by `python -m experiments.noise_levels`; {part} part ({n_scans} scans), 4×, row offset 0, one network",
+             "pass per λ with the generated pixels' residual noised (known rows clean); masked depth MAE [m] of",
+             f"prior + x̂0. `fill` (a residual of zero) scores {results['fill']:.3f} m, the shipped regression model",
+             f"{results['regression']:.3f} m.", "", f"![x0 error]({fig_path.relative_to(out.parent)})", "",
+             head, "|:--|" + "--:|" * len(LOGSNRS)]  # fmt: skip
+    for name, errs in results["models"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{errs[lam]:.3f}" for lam in LOGSNRS) + " |")
+    out.write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        models = _models(args.model)
+        spec = next(iter(models.values())).config.image
+        images, _ = load_part(args.part, args.data_dir, spec)
+        gen_rows = np.arange(images.shape[1]) % 4 != 0
+        mask = np.broadcast_to(gen_rows[None, :, None], images.shape[:3]).astype(np.float32)
+        results = measure(models, images, mask)
+    except ValueError as exc:
+        print(f"noise_levels: {exc}", file=sys.stderr)
+        return 2
+    write(results, Path(args.out), args.part, len(images))
+    print(Path(args.out).read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
