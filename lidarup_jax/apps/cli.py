@@ -51,6 +51,7 @@ from lidarup_jax.apps.common import (  # noqa: F401 - re-exported: these lived h
     OUTPUT_FORMATS,
     PROG,
     CLIError,
+    cli_message,
     collect_inputs,
     compile_cache_dir,
     load_model,
@@ -128,14 +129,14 @@ def student_steps() -> int:
 def _cmd_upsample(args) -> int:
     if args.steps is None:  # the packaged student samples with the step count it was distilled for
         args.steps = student_steps() if args.model == "student" and args.checkpoint is None else 8
+    if args.model == "regression" and args.samples:
+        raise CLIError("--samples: the regression model is deterministic (one network pass); leave --samples out")
     if any(is_capture(p) for p in args.inputs):  # Velodyne / Ouster .pcap: decoded into revolutions
         return upsample_capture_command(args)
     positive("--steps", args.steps)
     positive("--ratio", args.ratio, 2)
     positive("--batch-size", args.batch_size)
     positive("--samples", args.samples, 2)
-    if args.model == "regression" and args.samples:
-        raise CLIError("--samples: the regression model is deterministic (one network pass); leave --samples out")
     if any(is_recording(p) for p in args.inputs):  # ROS bags / MCAP: recording in, recording out
         return upsample_recording_command(args)
     return upsample_files(args)
@@ -239,6 +240,18 @@ def _sensor_names() -> str:
     return ", ".join(SENSOR_NAMES)
 
 
+def _add_read_flags(parser) -> None:
+    """The point-cloud file reading flags (`lidarup_jax.apps.common.READ_FLAGS`)."""
+    parser.add_argument("--drop-nonfinite", action="store_true",
+                        help="drop points with NaN/inf coordinates or reflectance (default: skip such a file)")
+    parser.add_argument("--fill-reflectance", type=float, metavar="R",
+                        help="constant reflectance in [0, 1] for files without a reflectance/intensity field")
+    parser.add_argument("--reflectance-scale", type=float, metavar="S",
+                        help="multiply the stored reflectance/intensity by S instead of the automatic scaling")
+    parser.add_argument("--columns", type=int, choices=(4, 5),
+                        help=".bin files: 4 (KITTI x, y, z, reflectance) or 5 (nuScenes, + ring) columns (default: detected)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``lidarup`` argument parser (sub-commands upsample, show, info, convert-r2dm)."""
     p = _Parser(prog=PROG, description="Fast LiDAR upsampling with conditional diffusion models (JAX).")
@@ -278,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "output recording): the PointCloud2 topic to upsample (default: the only one)")
     u.add_argument("--output-topic", metavar="TOPIC", help="recordings: topic of the upsampled clouds (default TOPIC_dense)")
     u.add_argument("--replace", action="store_true", help="recordings: write the upsampled clouds on TOPIC itself")
+    _add_read_flags(u)
     u.set_defaults(handler=_cmd_upsample)
 
     s = sub.add_parser("show", help="draw range/reflectance images, bird's-eye and perspective views as PNGs",
@@ -296,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rerun", action="store_true", help="interactive 3D view (Rerun): input, output, generated points "
                    "and uncertainty on a 'scan' timeline, range images beside; the i-th file without and the i-th "
                    "with a 'generated' field are step i")
+    _add_read_flags(s)
     s.set_defaults(handler=_cmd_show)
 
     i = sub.add_parser("info", help="print a checkpoint's config and parameter count")
@@ -325,7 +340,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return args.handler(args)
     except (CLIError, GeometryError) as exc:
-        print(f"{where}: error: {one_line(exc)}", file=sys.stderr)
+        print(f"{where}: error: {cli_message(exc)}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         print(f"{where}: interrupted", file=sys.stderr)
@@ -339,7 +354,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except Exception as exc:  # noqa: BLE001 - one line for users; LIDARUP_DEBUG=1 for the traceback
         if os.environ.get("LIDARUP_DEBUG"):
             raise
-        print(f"{where}: error: {type(exc).__name__}: {one_line(exc)} (set LIDARUP_DEBUG=1 for a traceback)",
+        print(f"{where}: error: {type(exc).__name__}: {cli_message(exc)} (set LIDARUP_DEBUG=1 for a traceback)",
               file=sys.stderr)
         return EXIT_ERROR
 

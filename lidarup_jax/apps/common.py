@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -47,6 +48,36 @@ class CLIError(Exception):
 def one_line(text) -> str:
     """``text`` with every run of whitespace (newlines included) as one space."""
     return " ".join(str(text).split())
+
+
+# The `lidarup_jax.data.formats.read_points` keyword arguments and the flags of `lidarup upsample`
+# and `lidarup show` that set them (`read_options`). The library's messages hint at the keywords
+# ("pass drop_nonfinite=True to drop them"); `cli_message` names the flags instead.
+READ_FLAGS = {"drop_nonfinite": "--drop-nonfinite", "fill_reflectance": "--fill-reflectance",
+              "reflectance_scale": "--reflectance-scale", "columns": "--columns"}
+_KEYWORD_HINT = re.compile(r"\b(" + "|".join(READ_FLAGS) + r")=([^\s,;)]*)")
+
+
+def read_options(args) -> dict:
+    """The `read_points` keyword arguments of the `READ_FLAGS` in ``args`` (defaults where unset)."""
+    return {"drop_nonfinite": bool(getattr(args, "drop_nonfinite", False)),
+            "fill_reflectance": getattr(args, "fill_reflectance", None),
+            "reflectance_scale": getattr(args, "reflectance_scale", None),
+            "columns": getattr(args, "columns", None)}
+
+
+def _flag_for(match) -> str:
+    name, value = match.group(1), match.group(2)
+    if name == "drop_nonfinite":  # a switch: "drop_nonfinite=True" -> "--drop-nonfinite"
+        return READ_FLAGS[name]
+    return f"{READ_FLAGS[name]} {value or 'VALUE'}"
+
+
+def cli_message(text) -> str:
+    """`one_line` of ``text`` with the library's keyword hints written as the `READ_FLAGS` that
+    do the same: "pass drop_nonfinite=True" -> "pass --drop-nonfinite", "columns=4" -> "--columns 4",
+    "reflectance_scale=" -> "--reflectance-scale VALUE"."""
+    return _KEYWORD_HINT.sub(_flag_for, one_line(text))
 
 
 # --------------------------------------------------------------------------------------------
@@ -211,10 +242,11 @@ def collect_inputs(paths: Sequence[str], exclude: Optional[Path] = None):
 
 
 def problem_text(path, exc) -> str:
-    """One line naming ``path`` and the problem ``exc`` (format errors already name the file)."""
+    """One line naming ``path`` and the problem ``exc`` (format errors already name the file), with
+    the library's keyword hints as CLI flags (`cli_message`)."""
     if isinstance(exc, PointCloudFormatError):
-        return one_line(exc)
-    return one_line(f"{path}: {exc}")
+        return cli_message(exc)
+    return cli_message(f"{path}: {exc}")
 
 
 def skip(path, exc) -> None:

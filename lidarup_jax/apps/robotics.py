@@ -22,6 +22,7 @@ from lidarup_jax.apps.common import (
     HOLDS_FIELDS,
     PROG,
     CLIError,
+    cli_message,
     get_sensor,
     model_for,
     positive,
@@ -72,7 +73,7 @@ def upsample_recording_command(args) -> int:
         summary = upsample_recording(
             params, src, dst, geom, topic=args.topic, output_topic=args.output_topic, replace=args.replace,
             steps=args.steps, samples=args.samples, batch_size=args.batch_size, seed=args.seed, progress=bar.update,
-            on_problem=lambda text: tqdm.write(f"{PROG}: {' '.join(text.split())}", file=sys.stderr),
+            on_problem=lambda text: tqdm.write(f"{PROG}: {cli_message(text)}", file=sys.stderr),
             on_start=start)
     except RecordingError as exc:
         raise CLIError(str(exc)) from None

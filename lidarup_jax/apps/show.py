@@ -16,6 +16,7 @@ from lidarup_jax.apps.common import (
     collect_inputs,
     get_sensor,
     positive,
+    read_options,
     show_sensor,
     skip,
     strip_ext,
@@ -29,9 +30,10 @@ from lidarup_jax.io.rerun_view import RerunError, ViewFrame, record
 __all__ = ["show_pngs", "show_rerun"]
 
 
-def _draw_file(path, rel, outdir: Path, base, grid, ratio: int, extent: float):
-    """Write FILE_range.png, FILE_bev.png and FILE_view.png; returns (points, paths written)."""
-    pts = read_points(path)
+def _draw_file(path, rel, outdir: Path, base, grid, ratio: int, extent: float, read: dict):
+    """Write FILE_range.png, FILE_bev.png and FILE_view.png; returns (points, paths written).
+    ``read``: `read_points` keyword arguments (`read_options`)."""
+    pts = read_points(path, **read)
     img = viz.compose_dense_image(pts, read_fields(path).get("generated"), base, ratio)
     stem = outdir / rel.parent / strip_ext(rel.name)
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -45,9 +47,9 @@ def _draw_file(path, rel, outdir: Path, base, grid, ratio: int, extent: float):
     return pts, written
 
 
-def _draw_compare(src: Path, dst: Path, outdir: Path, base, grid, ratio: int, extent: float):
+def _draw_compare(src: Path, dst: Path, outdir: Path, base, grid, ratio: int, extent: float, read: dict):
     """Write OUT_compare.png (input vs output); returns (input points, output points, path)."""
-    a, b = read_points(src), read_points(dst)
+    a, b = read_points(src, **read), read_points(dst, **read)
     names = (f"input ({base.name})", f"output ({grid.name})")
     images = {names[0]: scan_to_image(a, base),
               names[1]: viz.compose_dense_image(b, read_fields(dst).get("generated"), base, ratio)}
@@ -80,7 +82,7 @@ def show_pngs(args) -> int:
     grid = dense if args.ratio > 1 else base
     for path, rel in items:
         try:
-            pts, written = _draw_file(path, rel, outdir, base, grid, args.ratio, args.extent)
+            pts, written = _draw_file(path, rel, outdir, base, grid, args.ratio, args.extent, read_options(args))
         except (ValueError, OSError) as exc:
             skip(path, exc)
             failed += 1
@@ -89,7 +91,7 @@ def show_pngs(args) -> int:
     if args.compare:
         src, dst = (Path(p) for p in args.compare)
         try:
-            a, b, target = _draw_compare(src, dst, outdir, base, grid, args.ratio, args.extent)
+            a, b, target = _draw_compare(src, dst, outdir, base, grid, args.ratio, args.extent, read_options(args))
         except (ValueError, OSError) as exc:
             skip(f"--compare {src} {dst}", exc)
             failed += 1
@@ -98,12 +100,13 @@ def show_pngs(args) -> int:
     return EXIT_FILES_FAILED if failed else EXIT_OK
 
 
-def _read_views(items):
-    """(inputs [(path, points)], outputs [(path, points, generated, uncertainty)], files skipped)."""
+def _read_views(items, read: dict):
+    """(inputs [(path, points)], outputs [(path, points, generated, uncertainty)], files skipped);
+    ``read``: `read_points` keyword arguments (`read_options`)."""
     inputs, outputs, failed = [], [], 0
     for path, _ in items:
         try:
-            pts = read_points(path)
+            pts = read_points(path, **read)
             fields = read_fields(path)
         except (ValueError, OSError) as exc:
             skip(path, exc)
@@ -149,7 +152,7 @@ def show_rerun(args) -> int:
         items += [(Path(p), Path(Path(p).name)) for p in args.compare]
     for text in problems:
         print(f"{PROG}: skipped {text}", file=sys.stderr)
-    inputs, outputs, failed = _read_views(items)
+    inputs, outputs, failed = _read_views(items, read_options(args))
     failed += len(problems)
     if max(len(inputs), len(outputs)) == 0:
         raise CLIError("nothing could be read")

@@ -75,13 +75,14 @@ def upsample_files(args) -> int:
     return common.EXIT_FILES_FAILED if failed else common.EXIT_OK
 
 
-def _load_chunk(chunk, b0: int, geom: Geometry):
-    """[(file index, path, out, fmt, points, read seconds)] of the readable files; the number skipped."""
+def _load_chunk(chunk, b0: int, geom: Geometry, args):
+    """[(file index, path, out, fmt, points, read seconds)] of the readable files (read with the
+    read flags of ``args``, `common.read_options`); the number skipped."""
     loaded, failed = [], 0
     for i, (path, out, fmt) in enumerate(chunk):
         t0 = time.perf_counter()
         try:
-            pts = read_points(path)
+            pts = read_points(path, **common.read_options(args))
             check_known_rows(prepare_scan(pts, geom), geom)  # validates the points before they join a batch
         except (ValueError, OSError) as exc:
             common.skip(path, exc)
@@ -132,7 +133,7 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
     try:
         for b0 in range(0, len(plans), batch):
             chunk = plans[b0 : b0 + batch]
-            loaded, bad = _load_chunk(chunk, b0, geom)
+            loaded, bad = _load_chunk(chunk, b0, geom, args)
             failed += bad
             if loaded:
                 t0 = time.perf_counter()

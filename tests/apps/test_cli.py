@@ -231,6 +231,53 @@ def test_scans_with_no_returns_on_the_kept_rows_are_refused(ckpt, tmp_path, caps
     assert "1 of 3 file(s) written" in stdout
 
 
+def test_read_problems_name_the_cli_flags_that_fix_them(ckpt, tmp_path, capsys):
+    """The library's hints ("pass drop_nonfinite=True", "fill_reflectance=0.0") reach the user as
+    the flags of the command (--drop-nonfinite, --fill-reflectance), and those flags work."""
+    pts = read_points(KITTI[0])
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    bad = pts.copy()
+    bad[5, 1] = np.nan
+    np.save(inputs / "nan.npy", bad)
+    np.savez(inputs / "noref.npz", xyz=pts[:, :3])
+    common = ["--checkpoint", ckpt, "--mode", "thin", "--ratio", "4", *FAST]
+    rc, _, err = run(capsys, "upsample", inputs, "-o", tmp_path / "out", *common)
+    assert rc == 1
+    skipped = [l for l in err.splitlines() if "skipped" in l]
+    assert len(skipped) == 2 and "=True" not in err and "_nonfinite" not in err and "fill_reflectance" not in err, err
+    assert "nan.npy" in skipped[0] and "pass --drop-nonfinite to drop them" in skipped[0]
+    assert "noref.npz" in skipped[1] and "pass --fill-reflectance 0.0 to use a constant" in skipped[1]
+    rc, _, err = run(capsys, "upsample", inputs, "-o", tmp_path / "out", *common, "--drop-nonfinite",
+                     "--fill-reflectance", "0")
+    assert rc == 0, err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["nan.npy", "noref.npz"]
+    dense = read_points(tmp_path / "out" / "nan.npy")
+    assert dense.shape[0] > 10_000 and np.isfinite(dense).all()  # the NaN point dropped, the rest upsampled
+    rc, _, err = run(capsys, "show", inputs / "nan.npy", "-o", tmp_path / "pics")
+    assert rc == 1 and "pass --drop-nonfinite" in err
+    assert run(capsys, "show", inputs / "nan.npy", "-o", tmp_path / "pics", "--drop-nonfinite")[0] == 0
+
+
+def test_cli_message_rewrites_every_read_keyword_hint():
+    from lidarup_jax.apps.common import cli_message
+
+    assert cli_message("x.bin: pass columns=4 or columns=5") == "x.bin: pass --columns 4 or --columns 5"
+    assert cli_message("or pass columns=4 to read it as it is)") == "or pass --columns 4 to read it as it is)"
+    assert cli_message("values in [0, 7e+04]; pass reflectance_scale=") == "values in [0, 7e+04]; pass --reflectance-scale VALUE"
+    assert cli_message("1 of 2 points\nhave NaN; pass drop_nonfinite=True to drop them") == (
+        "1 of 2 points have NaN; pass --drop-nonfinite to drop them")
+    assert cli_message("sensor columns=64 wide") == "sensor --columns 64 wide"  # the rule is textual
+    assert cli_message("nothing to rewrite") == "nothing to rewrite"
+
+
+def test_regression_samples_error_names_the_flag_for_captures_too(tmp_path, capsys):
+    for inp in (tmp_path / "scan.bin", tmp_path / "capture.pcap"):
+        rc, _, err = run(capsys, "upsample", inp, "-o", tmp_path / "out", "--model", "regression", "--samples", "2")
+        assert rc == 2 and "samples=1" not in err
+        assert_one_line_error(err, "--samples", "leave --samples out")
+
+
 @pytest.mark.parametrize(
     "extra, needles",
     [
