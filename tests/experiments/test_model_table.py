@@ -1,0 +1,65 @@
+"""experiments.model_table: the README's marked table is rewritten in place, and the tables' layout
+(no model is scored here)."""
+
+import pytest
+
+from experiments import model_table as mt
+
+FAKE_README = f"""# tool
+
+intro
+
+{mt.START_MARKER}
+| old | table |
+|--|--|
+| 1 | 2 |
+{mt.END_MARKER}
+
+## After
+
+kept
+"""
+
+
+def test_rewrite_replaces_only_what_lies_between_the_markers():
+    out = mt.rewrite_between_markers(FAKE_README, "| new |\n|--|\n| 3 |\n")
+    assert out.startswith("# tool\n\nintro\n\n" + mt.START_MARKER + "\n| new |\n|--|\n| 3 |\n" + mt.END_MARKER)
+    assert out.endswith("\n\n## After\n\nkept\n")
+    assert "old" not in out
+    # idempotent: rewriting again with the same block changes nothing
+    assert mt.rewrite_between_markers(out, "| new |\n|--|\n| 3 |") == out
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["no markers at all\n", f"{mt.START_MARKER}\nonly the start\n", f"{mt.END_MARKER}\n{mt.START_MARKER}\n",
+     f"{mt.START_MARKER}\n{mt.END_MARKER}\n{mt.START_MARKER}\n{mt.END_MARKER}\n"],
+)  # fmt: skip
+def test_missing_misordered_or_doubled_markers_are_an_error(text):
+    with pytest.raises(mt.MarkerError):
+        mt.rewrite_between_markers(text, "x")
+
+
+def _fake_results():
+    metrics = {k: 1.0 for _, k, _, _ in mt.FULL_COLUMNS}
+    return {e: {"masked": dict(metrics), "seed": dict(metrics)} for e in mt.ENTRIES}
+
+
+def test_tables_have_one_row_per_entry_and_name_their_command():
+    times = {"diffusion": 0.95, "regression": 0.15, "student": 0.15, "fill": 0.003, "bilinear": 0.0014}
+    steps = {"diffusion": 8, "student": 1}
+    block = mt.readme_table(_fake_results(), times, "Some CPU, 2 CPUs", 5, steps, 1.5)
+    rows = [ln for ln in block.splitlines() if ln.startswith("| ") and not ln.startswith("| model")]
+    assert len(rows) == len(mt.ENTRIES)
+    assert mt.COMMAND in block and "Some CPU, 2 CPUs (load average 1.5)" in block
+    assert "| 0.95 s |" in rows[0] and "8 steps" in rows[0] and "(1 step)" in rows[2] and "| 3.0 ms |" in rows[3]
+    full = mt.models_markdown(_fake_results(), times, "Some CPU, 2 CPUs", ["a.bin"], (0.1, 0.2, 0.3), 60.0, 5, steps)
+    assert full.count("\n| ") == len(mt.ENTRIES) + 1 and "`a.bin`" in full and mt.COMMAND in full
+
+
+def test_main_refuses_a_readme_without_markers_before_scoring(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text("# no table here\n")
+    with pytest.raises(mt.MarkerError):
+        mt.main(["--data-dir", str(tmp_path / "missing"), "--readme", str(readme), "--out", str(tmp_path / "m.md")])
+    assert not (tmp_path / "m.md").exists()
