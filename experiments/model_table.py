@@ -198,7 +198,7 @@ def readme_table(results: dict, times: dict, machine: str, n_scans: int, steps: 
               "`masked`: generated pixels whose truth has a return, `seed`: every pixel (the authors' code);",
               f"Chamfer over the whole cloud. Time: one 64×1024 scan on {machine} (load average {load:.1f}). Made by",
               "", "```bash", GATHER + "   # once: the split's scans",
-              COMMAND + "                                 # docs/models.md: every metric, the machine", "```"]  # fmt: skip
+              COMMAND.ljust(len(GATHER)) + "   # docs/models.md: every metric, the machine", "```"]  # fmt: skip
     return "\n".join(lines)
 
 
@@ -235,7 +235,7 @@ def models_markdown(results: dict, times: dict, machine: str, names: list, load:
         "",
         "## Time per scan",
         "",
-        f"The library call on one 64×1024 scan (`upsample(params, sparse, steps=…)`, `regression.predict`,",
+        "The library call on one 64×1024 scan (`upsample(params, sparse, steps=…)`, `regression.predict`,",
         f"`column_fill` under `jit`, `baselines.interpolate_rows`), median of {repeats} runs after a compiling call,",
         f"float32, batch 1. Machine: {machine}; Python {platform.python_version()}, jax {jax.__version__};",
         f"load average at the start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min: other jobs share",
