@@ -33,6 +33,7 @@ import sys
 
 from experiments.common import experiment_parser, fit_or_exit, held_out_names, option_int
 from lidarup_jax.data import sources
+from lidarup_jax.data.scans import BadScanError
 from lidarup_jax.data.pipeline import augment_names
 from lidarup_jax.fitting import parallel
 from lidarup_jax.fitting.fit import FitOptions, adapt_init_weights, with_train_overrides
@@ -192,7 +193,10 @@ def run(args) -> dict:
     """Train as the command line says (`lidarup_jax.fitting.fit.fit`); errors become one-line exits."""
     config = _resolve_config(args)
     parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
-    source, description, held_out = build_source(args, config)
+    try:
+        source, description, held_out = build_source(args, config)
+    except BadScanError as exc:  # the library's hint names its keyword; this command's flag is --skip-bad
+        raise SystemExit(str(exc).replace("use on_error='skip'", "pass --skip-bad"))
     try:
         options = FitOptions(num_threads=args.num_threads, eval_scans=args.eval_scans, eval_steps=args.eval_steps,
                              sample_panels=args.sample_panels)

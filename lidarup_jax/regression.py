@@ -127,7 +127,7 @@ def regression_config(base: str | Config = "tiny", *, base_channels: int | None 
     ``column_fill`` prior input; ``base_channels`` widens it; ``train_overrides`` replace
     `TrainConfig` fields (learning_rate, total_steps, warmup_steps, batch_size, ...)."""
     cfg = load_config(base) if isinstance(base, str) else base
-    model = dataclasses.replace(cfg.model, data_channels=_DATA_CHANNELS, prior="column_fill")
+    model = dataclasses.replace(cfg.model, data_channels=_DATA_CHANNELS, prior="column_fill", validity_channel=False)
     if base_channels is not None:
         model = dataclasses.replace(model, base_channels=int(base_channels))
     train = dataclasses.replace(cfg.train, **train_overrides) if train_overrides else cfg.train
@@ -135,9 +135,10 @@ def regression_config(base: str | Config = "tiny", *, base_channels: int | None 
 
 
 def is_regression_model(params: ModelParams) -> bool:
-    """Whether ``params`` is a regression model (3 data channels, column_fill prior)."""
+    """Whether ``params`` is a regression model (3 data channels, column_fill prior, and not a
+    diffusion model's validity channel)."""
     m = params.config.model
-    return m.data_channels == _DATA_CHANNELS and m.prior == "column_fill"
+    return m.data_channels == _DATA_CHANNELS and m.prior == "column_fill" and not m.validity_channel
 
 
 def row_mask(height: int, ratio: int, offset=0):

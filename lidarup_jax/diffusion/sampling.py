@@ -38,6 +38,7 @@ from lidarup_jax.diffusion.keys import DEFAULT_KEY_SEED, per_sample_keys, sample
 from lidarup_jax.diffusion.masks import upsample_mask
 from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
 from lidarup_jax.diffusion.summary import filter_uncertain, summarize_samples
+from lidarup_jax.diffusion.validity import add_validity, read_validity
 from lidarup_jax.model.denoiser import denoise_cached, precompute_coord_term, precompute_winograd_planes
 from lidarup_jax.model.params import ModelParams
 
@@ -111,8 +112,9 @@ def _check_noises(noises, shape, what: str):
     return noises.astype(jnp.float32)
 
 
-@partial(jax.jit, static_argnames=("steps", "return_trajectory"))
-def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, noises=None, return_trajectory: bool = False):
+@partial(jax.jit, static_argnames=("steps", "return_trajectory", "reading"))
+def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, noises=None, return_trajectory: bool = False,
+                   reading: str = "drop"):  # fmt: skip
     """Jitted conditional reverse diffusion with in-loop mask blending.
 
     Args:
@@ -126,12 +128,17 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, nois
         ``noises[0]`` is the initial x_1 (used on the generated pixels) and ``noises[k + 1]``
         the noise of step k (t_k -> t_{k+1}), the order of the authors' `conditional_sample`.
       return_trajectory: also return the chain after every step (static; off by default).
+      reading: for a model with a validity channel, "drop" (no return where it says so) or
+        "keep" (every surface): `lidarup_jax.diffusion.validity.read_validity` (static).
     Returns:
       (B, H, W, C) float32 sample; pixels with mask = 0 equal x_known exactly. With
       `return_trajectory`, a pair (sample, trajectory) where trajectory (steps, B, H, W, C) is x
       after each step's blend, before the final clamp (for a residual model: image − prior).
     """
     cfg = params.config.diffusion
+    x_image = x_known
+    if params.config.model.validity_channel:  # the chain runs on (depth, reflectance, validity)
+        x_known = add_validity(x_known, params.config.image)
     step_fn = diffusion.reverse_step(cfg)
     logsnr = diffusion.logsnr_schedule(diffusion.time_grid(steps), cfg)  # (steps + 1,)
     generate = mask[..., None] > 0.5  # (B, H, W, 1)
@@ -169,6 +176,8 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, nois
     x, trajectory = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jnp.arange(1, steps + 1) if noises is None else noises[1:]))
     # known pixels: x_known exactly (no prior, no clamp: the last blend already put them there)
     x = jnp.where(generate, compose(x, prior, clamp=cfg.clamp_output), x_known)
+    if params.config.model.validity_channel:
+        x = jnp.where(generate, read_validity(x, reading), x_image)
     return (x, trajectory) if return_trajectory else x
 
 
@@ -187,7 +196,7 @@ def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
     """
     steps = _validate_steps(steps, where="inpaint")
     spec = params.config.image
-    x, single = validate_image(image, "image", params.config.model.data_channels, spec.width)
+    x, single = validate_image(image, "image", params.config.model.image_channels, spec.width)
     if x.shape[1] != spec.height:
         raise ValueError(f"image: height {x.shape[1]} does not match the model's {spec.height} rows")
     m = jnp.asarray(mask)
@@ -201,7 +210,7 @@ def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
 
 def _dense_from_sparse(params: ModelParams, sparse_img, ratio):
     spec = params.config.image
-    x, single = validate_image(sparse_img, "sparse_img", params.config.model.data_channels, spec.width)
+    x, single = validate_image(sparse_img, "sparse_img", params.config.model.image_channels, spec.width)
     rows = x.shape[1]
     if ratio is None:
         if spec.height % rows:

@@ -30,6 +30,7 @@ from flax import struct
 from lidarup_jax.diffusion import schedule as diffusion
 from lidarup_jax.diffusion.masks import sample_masks
 from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
+from lidarup_jax.diffusion.validity import add_validity
 from lidarup_jax.geometry.projection import validity_threshold
 from lidarup_jax.model.config import Config, TrainConfig
 from lidarup_jax.model.denoiser import denoise, init_params
@@ -153,13 +154,14 @@ def depth_metres(depth, spec):
     return jnp.power(jnp.float32(spec.max_depth + 1.0), (depth + 1.0) * 0.5) - 1.0
 
 
-def _l1_x0_loss_parts(output, x_t, images, prior, loss_mask, logsnr, cfg: Config):
+def _l1_x0_loss_parts(output, x_t, images, prior, loss_mask, logsnr, cfg: Config, mask=None):
     """The ``objective="l1_x0"`` loss: (loss (), per_sample (B,), weight (B,) of ones).
 
     The clean-image estimate (clipped so that prior + x0_hat stays in [-1, 1]) composed with
-    the prior is compared with ``images`` (B, H, W, 2) on the (B, H, W) ``loss_mask``: depth
+    the prior is compared with ``images`` (B, H, W, C) on the (B, H, W) ``loss_mask``: depth
     error in metres / L1_DEPTH_SCALE_M plus half the reflectance error ([0, 1] scale), summed
-    per pixel and averaged over each sample's masked pixels.
+    per pixel and averaged over each sample's masked pixels. With a validity channel (C = 3),
+    plus half its error (0 or 1 for a ±1 estimate) averaged over the generated pixels of ``mask``.
     """
     if loss_mask.ndim != 3:
         raise ValueError("l1_x0 objective: needs a (B, H, W) pixel loss mask (a conditional config)")
@@ -169,6 +171,9 @@ def _l1_x0_loss_parts(output, x_t, images, prior, loss_mask, logsnr, cfg: Config
     depth_err = jnp.abs(depth_metres(pred[..., 0], cfg.image) - depth_metres(images[..., 0], cfg.image))
     err = depth_err / L1_DEPTH_SCALE_M + 0.5 * jnp.abs(pred[..., 1] - images[..., 1])
     per_sample = jnp.sum(err * loss_mask, axis=(1, 2)) / (jnp.sum(loss_mask, axis=(1, 2)) + LOSS_EPS)
+    if cfg.model.validity_channel:
+        v_err = 0.5 * jnp.abs(pred[..., 2] - images[..., 2])
+        per_sample = per_sample + jnp.sum(v_err * mask, axis=(1, 2)) / (jnp.sum(mask, axis=(1, 2)) + LOSS_EPS)
     weight = jnp.ones_like(per_sample)
     return jnp.mean(per_sample), per_sample, weight
 
@@ -228,7 +233,8 @@ def draw_training_inputs(key, images, coords, config: Config):
       (images, coords, mask, t, noise): the images and angles after the random azimuth crop
       (``train.crop_width``; unchanged without one), mask (B, H, W') float32 with 1 on the
       pixels to generate (all ones for an unconditional config), t (B,) uniform in [0, 1),
-      noise (B, H, W', C) standard normal.
+      noise (B, H, W', C) standard normal, C = ``config.model.data_channels`` (one more than the
+      images' for a model with a validity channel).
     """
     k_crop, k_mask, k_t, k_noise = jax.random.split(key, 4)
     crop = config.train.crop_width
@@ -236,7 +242,7 @@ def draw_training_inputs(key, images, coords, config: Config):
         images, coords = random_azimuth_crop(k_crop, images, coords, crop)
     batch, height, width, _ = images.shape
     t = draw_times(k_t, batch, config.train)
-    noise = jax.random.normal(k_noise, images.shape, jnp.float32)
+    noise = jax.random.normal(k_noise, images.shape[:3] + (config.model.data_channels,), jnp.float32)
     if config.masks.unconditional:
         mask = jnp.ones((batch, height, width), jnp.float32)
     else:
@@ -271,18 +277,23 @@ def diffusion_loss(weights, coords, config: Config, images, mask, t, noise):
         else:  # R2DM: every element counts, the loss is the mean over C*H*W
             loss_mask = jnp.broadcast_to(mask[..., None], images.shape).astype(jnp.float32)
     else:
+        if cfg.model.validity_channel:  # (depth, reflectance) -> (depth, reflectance, validity)
+            images = add_validity(images, cfg.image)
         prior = compute_prior(cfg.model.prior, images, mask, cfg.image)
         x0 = residual(images, prior)  # a residual model diffuses image - prior (0 on the known pixels)
         if cfg.train.ignore_ray_drop:  # surfaces only: no target, no loss where the truth has no return
             valid = images[..., 0] > validity_threshold(cfg.image)
-            x0 = jnp.where(valid[..., None], x0, 0.0)
+            surface = jnp.where(valid[..., None], x0[..., :2], 0.0)
+            x0 = jnp.concatenate([surface, x0[..., 2:]], axis=-1)  # the validity channel keeps its target
             loss_mask = mask * valid.astype(mask.dtype)
     x_t = jnp.where(mask[..., None] > 0.5, diffusion.q_sample(x0, logsnr, noise), x0)
     params = ModelParams(weights=weights, coords=coords, config=cfg)
     output = denoise(params, x_t, logsnr, prior=prior)
     if cfg.train.objective == "l1_x0":
         target = x0
-        loss, per_sample, weight = _l1_x0_loss_parts(output, x_t, images, prior, loss_mask, logsnr, cfg)
+        loss, per_sample, weight = _l1_x0_loss_parts(output, x_t, images, prior, loss_mask, logsnr, cfg, mask)
+    elif cfg.model.validity_channel:
+        raise ValueError(f"Config {cfg.name!r}: a validity channel needs the l1_x0 objective")
     else:
         target = noise if cfg.diffusion.prediction == "eps" else diffusion.v_target(x0, noise, logsnr)
         if cfg.diffusion.prediction == "x0":

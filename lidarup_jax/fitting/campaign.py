@@ -38,7 +38,6 @@ from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from lidarup_jax.data import splits
@@ -63,10 +62,10 @@ from lidarup_jax.model.config import Config, config_from_dict, config_to_dict, l
 from lidarup_jax.regression import RegressionSettings, draw_batch
 
 __all__ = ["CampaignPlan", "CampaignError", "load_plan", "work_dir", "build_config", "campaign_train_step",
-           "read_curve", "campaign_status", "run_campaign", "PID_FILE"]  # fmt: skip
+           "read_curve", "best_score", "fill_scores", "campaign_status", "run_campaign", "PID_FILE"]  # fmt: skip
 
 PID_FILE = "RUNNING.pid"
-SCORE_KEY = "masked_depth_mae_m"  # what "best on validation" means: masked depth MAE at the plan's first step count
+SCORE_KEY = "masked_depth_mae_m"  # what "best on validation" means (`best_score`)
 
 
 class CampaignError(ValueError):
@@ -196,8 +195,8 @@ def campaign_train_step(state: TrainState, images, settings: RegressionSettings)
     key, k_batch, k_t, k_noise = jax.random.split(state.key, 4)
     batch, coords, mask = draw_batch(k_batch, images, state.coords, settings)
     t = draw_times(k_t, batch.shape[0], state.config.train)
-    noise = jax.random.normal(k_noise, batch.shape, jnp.float32)
     cfg = state.config
+    noise = jax.random.normal(k_noise, batch.shape[:3] + (cfg.model.data_channels,), jnp.float32)
 
     def loss_fn(weights):
         return diffusion_loss(weights, coords, cfg, batch, mask, t, noise)[0]
@@ -216,12 +215,15 @@ def _settings(plan: CampaignPlan, batch_size: int) -> RegressionSettings:
 
 
 def _validation(params, images, plan: CampaignPlan) -> dict:
-    """Score the model at each of the plan's step counts on the validation images (offset 0)."""
-    names = [f"ours@{s}" for s in plan.eval_steps]
+    """Score the model at each of the plan's step counts on the validation images (offset 0);
+    a model with a validity channel under both readings (``ours@N``: drop, ``ours@N/keep``)."""
+    readings = ("drop", "keep") if params.config.model.validity_channel else ("drop",)
+    names = [_entry(s, r) for s in plan.eval_steps for r in readings]
 
     def predict(gt, mask, r0, scan_indices):
         keys = scan_keys(plan.seed, "ours", list(scan_indices))[:, 0]
-        return {f"ours@{s}": sampling.inpaint(params, gt, mask, steps=s, key=keys) for s in plan.eval_steps}
+        return {_entry(s, r): sampling.sample_inpaint(params, jnp.asarray(gt), jnp.asarray(mask), keys, steps=s, reading=r)
+                for s in plan.eval_steps for r in readings}  # fmt: skip
 
     res = score_offsets(predict, names, images, params.config.image, ratio=plan.ratio, offsets=(0,), point_metrics=True)
     return {n: _summary(res[n]) for n in names}
@@ -257,10 +259,23 @@ def _append_jsonl(path: Path, row: dict) -> None:
     _write_text(path, old + json.dumps(row) + "\n")
 
 
+def _entry(steps: int, reading: str = "drop") -> str:
+    return f"ours@{steps}" + ("" if reading == "drop" else f"/{reading}")
+
+
+def best_score(row: dict, plan: CampaignPlan) -> Optional[float]:
+    """A validation row's score for "best": the masked depth MAE at the plan's first step count,
+    read without drops when the model has a validity channel (the ``masked`` protocol's reading)."""
+    scores = row.get("scores", {})
+    for name in (_entry(plan.eval_steps[0], "keep"), _entry(plan.eval_steps[0])):
+        if name in scores:
+            return scores[name][SCORE_KEY]
+    return None
+
+
 def _best(curve: list[dict], plan: CampaignPlan) -> Optional[dict]:
-    key = f"ours@{plan.eval_steps[0]}"
-    rows = [r for r in curve if key in r.get("scores", {})]
-    return min(rows, key=lambda r: r["scores"][key][SCORE_KEY]) if rows else None
+    rows = [r for r in curve if best_score(r, plan) is not None]
+    return min(rows, key=lambda r: best_score(r, plan)) if rows else None
 
 
 def campaign_status(plan: CampaignPlan) -> dict:
@@ -344,8 +359,7 @@ class _Run:
                "eval_s": round(time.perf_counter() - t, 1), "scores": scores}  # fmt: skip
         best = _best(read_curve(self.plan), self.plan)
         _append_jsonl(self.wd / "curve.jsonl", row)
-        key = f"ours@{self.plan.eval_steps[0]}"
-        if best is None or scores[key][SCORE_KEY] < best["scores"][key][SCORE_KEY]:
+        if best is None or best_score(row, self.plan) < best_score(best, self.plan):
             save_checkpoint(self.wd / "best", params, step=step, extra={"campaign": self.plan.name, "scores": scores})
             _write_text(self.wd / "best" / "scores.json", json.dumps({"step": step, **scores}, indent=1))
         self.log("val " + json.dumps(row))
@@ -409,7 +423,7 @@ def run_campaign(plan: CampaignPlan, log: Callable[[str], None] = print, handle_
             "first_step": first, "last_step": step, "stop": reason, "cpu_s": round(run.cpu_s() - run.cpu_before, 1),
             "cpu_hours_total": round(run.cpu_s() / 3600, 4), "ended": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "best_step": best["step"] if best else None,
-            "best_score": best["scores"][f"ours@{plan.eval_steps[0]}"][SCORE_KEY] if best else None})  # fmt: skip
+            "best_score": best_score(best, plan) if best else None})  # fmt: skip
     finally:
         pid_path.unlink(missing_ok=True)
     return campaign_status(plan)

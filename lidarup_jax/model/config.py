@@ -130,6 +130,11 @@ class ModelConfig:
       conv_kernels: "auto" (the CPU conv kernels of `lidarup_jax.model.cpu_conv` on CPU backends,
         XLA's conv elsewhere) or "xla" (XLA's plain convolution and autodiff everywhere; the same
         parameters, and outputs equal up to float32 rounding).
+      validity_channel: the diffusion runs on a third channel beside depth and reflectance,
+        +1 where the pixel has a return and -1 where not (needs ``data_channels=3`` and a
+        prior): the model then says where the sensor returns nothing, and its images are read
+        with or without those drops (`lidarup_jax.diffusion.validity`). Images in and out of
+        the sampler stay (depth, reflectance): ``image_channels`` = 2.
     """
 
     data_channels: int = 2
@@ -147,6 +152,7 @@ class ModelConfig:
     prior: str = "none"
     temb_channels: Optional[int] = None
     conv_kernels: str = "auto"
+    validity_channel: bool = False
 
     def __post_init__(self):
         if isinstance(self.num_res_blocks, list):  # e.g. from JSON: keep the config hashable
@@ -179,6 +185,14 @@ class ModelConfig:
                 )
         if self.dropout != 0.0:
             raise ValueError("ModelConfig: only dropout=0 is supported (as in R2DM config H)")
+        if self.validity_channel and (self.data_channels != 3 or self.prior == "none"):
+            raise ValueError("ModelConfig: validity_channel needs data_channels=3 (depth, reflectance, validity) and a prior")
+
+    @property
+    def image_channels(self) -> int:
+        """Channels of the images the model takes and returns: 2 with a validity channel (it
+        is derived from the depth on the way in and read on the way out), else data_channels."""
+        return 2 if self.validity_channel else self.data_channels
 
     @property
     def num_levels(self) -> int:

@@ -258,3 +258,18 @@ def test_bad_split_and_init_are_one_line_errors(setup, tmp_path, extra, message)
     with pytest.raises(SystemExit, match=re.escape(message)) as exit_info:
         main(_cmd(setup, tmp_path / "bad", *extra)[3:])
     assert exit_info.value.code not in (0, None)
+
+
+def test_a_bad_scan_file_names_the_skip_bad_flag(setup, tmp_path):
+    """A truncated .bin in --data-dir stops the run with one message that names this command's
+    --skip-bad flag, not the library's on_error keyword."""
+    from experiments.train import main
+
+    data = tmp_path / "scans"
+    shutil.copytree(setup["data"], data)
+    (data / "truncated.bin").write_bytes(b"\x00" * 10)
+    args = _cmd(setup, tmp_path / "run")[3:]
+    args[args.index("--data-dir") + 1] = str(data)
+    with pytest.raises(SystemExit, match="--skip-bad") as exit_info:
+        main(args)
+    assert "on_error" not in str(exit_info.value)

@@ -1,0 +1,96 @@
+"""`lidarup_jax.diffusion.validity` and a diffusion model with a validity channel end to end."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from helpers import micro_config
+from lidarup_jax.diffusion import sampling, training
+from lidarup_jax.diffusion.prior import column_fill
+from lidarup_jax.diffusion.validity import add_validity, read_validity
+from lidarup_jax.model.config import ModelConfig
+from lidarup_jax.model.denoiser import init_params
+from lidarup_jax.regression import is_regression_model
+
+
+def _validity_config():
+    cfg = micro_config("c")
+    return dataclasses.replace(
+        cfg,
+        model=dataclasses.replace(cfg.model, data_channels=3, prior="column_fill", validity_channel=True),
+        diffusion=dataclasses.replace(cfg.diffusion, prediction="x0", sampler="ddim"),
+        train=dataclasses.replace(cfg.train, objective="l1_x0", ignore_ray_drop=True),
+    )
+
+
+def _scans(cfg, drop=0.2, seed=0):
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(-0.3, 0.9, (2, cfg.image.height, cfg.image.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < drop] = -1.0
+    images = np.stack([depth, np.where(depth > -1, 0.2, -1.0)], axis=-1).astype(np.float32)
+    mask = np.broadcast_to((np.arange(cfg.image.height) % 4 != 0)[None, :, None], images.shape[:3]).astype(np.float32)
+    return images, mask
+
+
+def test_add_and_read_validity():
+    img = jnp.array([[[[0.5, 0.1], [-1.0, -1.0]]]])
+    v = add_validity(img, micro_config("c").image)
+    np.testing.assert_array_equal(v[..., 2], [[[1.0, -1.0]]])
+    three = jnp.array([[[[0.5, 0.1, -0.2], [0.3, 0.4, 0.7]]]])
+    np.testing.assert_allclose(read_validity(three, "drop"), np.float32([[[[-1.0, -1.0], [0.3, 0.4]]]]), atol=0)
+    np.testing.assert_array_equal(read_validity(three, "keep"), three[..., :2])
+    with pytest.raises(ValueError, match="reading"):
+        read_validity(three, "maybe")
+
+
+def test_validity_channel_needs_three_channels_and_a_prior():
+    with pytest.raises(ValueError, match="validity_channel"):
+        ModelConfig(validity_channel=True)
+    with pytest.raises(ValueError, match="validity_channel"):
+        ModelConfig(validity_channel=True, data_channels=3)
+
+
+def test_untrained_validity_model_samples_fill_and_reads_both_ways():
+    """Zero-initialised: the sample is fill, and fill's own validity (empty where it has no valid
+    neighbour) is what "drop" reads; the known rows are the input bit for bit; the model takes and
+    returns two-channel images, and is not mistaken for a regression model."""
+    cfg = _validity_config()
+    params = init_params(cfg, jax.random.key(0))
+    assert not is_regression_model(params) and params.config.model.image_channels == 2
+    images, mask = _scans(cfg)
+    fill = np.asarray(column_fill(images, mask, cfg.image))
+    keys = sampling.per_sample_keys(jax.random.key(1), 2)
+    drop = np.asarray(sampling.sample_inpaint(params, images, mask, keys, steps=3))
+    keep = np.asarray(sampling.sample_inpaint(params, images, mask, keys, steps=3, reading="keep"))
+    assert drop.shape == images.shape
+    np.testing.assert_allclose(keep, fill, atol=3e-3)
+    np.testing.assert_allclose(drop, fill, atol=3e-3)  # fill's empty pixels are its validity -1
+    known = mask < 0.5
+    np.testing.assert_array_equal(drop[known], images[known])
+    out = sampling.inpaint(params, images, mask, steps=2)
+    assert out.shape == images.shape
+
+
+def test_validity_term_trains_toward_the_true_returns():
+    """The loss of a validity model adds half the validity error over every generated pixel:
+    the untrained model (fill's validity) pays for each pixel fill says has a return where the
+    truth has none; the mse objective is refused."""
+    cfg = _validity_config()
+    params = init_params(cfg, jax.random.key(0))
+    images, mask = _scans(cfg, drop=0.3)
+    t, noise = jnp.array([0.5, 1.0]), jax.random.normal(jax.random.key(2), images.shape[:3] + (3,))
+    loss, aux = training.diffusion_loss(params.weights, params.coords, cfg, images, mask, t, noise)
+    plain = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, data_channels=2, validity_channel=False))
+    plain_params = init_params(plain, jax.random.key(0))
+    surface_loss, _ = training.diffusion_loss(plain_params.weights, plain_params.coords, plain, images, mask, t, noise[..., :2])
+    fill = np.asarray(column_fill(images, mask, cfg.image))
+    wrong = ((fill[..., 0] > -1.0 + 1e-6) != (images[..., 0] > -1.0 + 1e-6)) & (mask > 0.5)
+    expected_v = np.mean(wrong.sum(axis=(1, 2)) / mask.sum(axis=(1, 2)))
+    np.testing.assert_allclose(float(loss) - float(surface_loss), expected_v, rtol=1e-4, atol=1e-6)
+    assert aux["x0"].shape[-1] == 3
+    mse = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, objective="mse"))
+    with pytest.raises(ValueError, match="l1_x0"):
+        training.diffusion_loss(params.weights, params.coords, mse, images, mask, t, noise)
