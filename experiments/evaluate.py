@@ -86,6 +86,8 @@ def _add_methods(p: argparse.ArgumentParser) -> None:
                    help="methods in table order (default: nearest bilinear bicubic fill, plus ours / r2dm when their checkpoint is given)")  # fmt: skip
     p.add_argument("--batch-size", type=int, default=4, help="scans per sampler call (results do not depend on it)")
     p.add_argument("--samples", type=int, default=1, help="samples per scan for the uncertainty entries (>= 2 to enable)")
+    p.add_argument("--keep-reading", action="store_true", help="also score 'ours' without drops (entries ours@N/keep): "
+                   "a model with a validity channel then keeps every generated surface")  # fmt: skip
     p.add_argument("--filter-std", type=float, default=None,
                    help="drop generated pixels whose depth std exceeds this fraction of their depth (needs --samples >= 2)")  # fmt: skip
     p.add_argument("--repaint-steps", type=int, default=32, help="RePaint outer steps of 'r2dm'")
@@ -222,7 +224,7 @@ def prepare(args) -> dict:
             repaint_steps=args.repaint_steps, resamples=args.resamples, jump=args.jump,
             interpolation_domain=args.domain, point_metrics=not args.no_point_metrics, voxel_size=args.voxel_size,
             fscore_tau=args.fscore_tau, max_scans=args.max_scans, example_scans=0 if args.no_figures else args.figure_scans,
-            workers=args.workers,
+            workers=args.workers, keep_reading=args.keep_reading,
         )  # fmt: skip
     except ValueError as exc:
         raise _Fail(str(exc).split(": ", 1)[-1]) from exc

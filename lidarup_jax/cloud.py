@@ -58,7 +58,8 @@ from lidarup_jax.geometry.projection import (
     thin_rows,
 )
 from lidarup_jax.geometry.sensors import get_sensor, sparse_sensor
-from lidarup_jax.regression import is_regression_model, predict
+from lidarup_jax.diffusion.validity import READINGS
+from lidarup_jax.regression import RegressionSettings, is_regression_model, predict
 
 __all__ = [
     "GeometryError",
@@ -433,7 +434,7 @@ def _finish_cloud(prep: Prepared, num_input: int, samples: np.ndarray, geom: Geo
 
 def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, steps: int = 8, samples: int = 1,
                     keys=None, pad_to: Optional[int] = None, rows=None,
-                    min_known_fraction: float = MIN_KNOWN_FRACTION) -> list[UpsampledCloud]:
+                    min_known_fraction: float = MIN_KNOWN_FRACTION, reading: str = "drop") -> list[UpsampledCloud]:
     """Upsample several scans in one batched sampler call.
 
     Args:
@@ -448,6 +449,9 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
       rows: optional B per-point beam rows ((N_b,) ints, or None for a scan), see `prepare_scan`.
       min_known_fraction: refuse a scan whose sparse image has fewer returns than this share of
         its pixels (`check_known_rows`, default `MIN_KNOWN_FRACTION`; 0 accepts every scan).
+      reading: "drop" (default: no point where the model expects no return, the sensor's look)
+        or "keep" (every generated surface, a dense cloud) for a model that says where the sensor
+        returns nothing (the regression model, a diffusion model with a validity channel).
     Returns:
       B `UpsampledCloud`s. Raises ValueError for bad points (shape, NaN/inf, range) and
       `EmptyScanError` (naming the scan's position in ``clouds``) for a scan with too few returns.
@@ -478,22 +482,27 @@ def upsample_clouds(params, clouds: Sequence[np.ndarray], geom: Geometry, *, ste
         x = np.concatenate([x, np.repeat(x[-1:], pad_to - b, axis=0)])
         keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad_to - b, axis=0)])
     if regression:
-        out = regression_samples(params, x, geom.ratio)
+        out = regression_samples(params, x, geom.ratio, reading)
     else:
-        out = np.asarray(upsample_samples(params, x, steps=steps, num_samples=samples, key=keys, ratio=geom.ratio))
+        out = np.asarray(upsample_samples(params, x, steps=steps, num_samples=samples, key=keys, ratio=geom.ratio,
+                                          reading=reading))  # fmt: skip
     return [_finish_cloud(p, np.asarray(c).shape[0], out[:, i], geom) for i, (p, c) in enumerate(zip(preps, clouds))]
 
 
-def regression_samples(params, sparse: np.ndarray, ratio: int) -> np.ndarray:
+def regression_samples(params, sparse: np.ndarray, ratio: int, reading: str = "drop") -> np.ndarray:
     """(1, B, H, W, 2): the one-pass regression model's prediction from (B, H/r, W, 2) sparse
-    rows (placed at rows 0, r, 2r, ...; "no return" where its validity probability is < 0.5),
-    laid out as one sample of the batch (`upsample_samples`' (K, B, ...) order)."""
-    return np.asarray(predict(params, sparse, ratio))[None]
+    rows (placed at rows 0, r, 2r, ...; "no return" where its validity probability is < 0.5,
+    or never for ``reading="keep"``), laid out as one sample of the batch (`upsample_samples`'
+    (K, B, ...) order)."""
+    if reading not in READINGS:
+        raise ValueError(f"unknown reading {reading!r}; known: {READINGS}")
+    settings = RegressionSettings(ratio=int(ratio), drop_threshold=0.0 if reading == "keep" else 0.5)
+    return np.asarray(predict(params, sparse, ratio, settings=settings))[None]
 
 
 def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, steps: int = 8, samples: int = 1,
                     key=None, mode: str = "auto", index: int = 0,
-                    min_known_fraction: float = MIN_KNOWN_FRACTION) -> UpsampledCloud:
+                    min_known_fraction: float = MIN_KNOWN_FRACTION, reading: str = "drop") -> UpsampledCloud:
     """Upsample one point cloud.
 
     Args:
@@ -504,7 +513,7 @@ def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, step
       steps: reverse steps; samples: K samples (mean + depth spread).
       key: PRNG key of the run (default key 0); index: this scan's index in the run, so that
         scan ``index`` gets the same result here as in a batched run (`scan_keys`).
-      min_known_fraction: see `upsample_clouds` (default `MIN_KNOWN_FRACTION`).
+      min_known_fraction, reading: see `upsample_clouds` (defaults `MIN_KNOWN_FRACTION`, "drop").
     Returns:
       An `UpsampledCloud`. Raises GeometryError when the sensor does not fit the model,
       `EmptyScanError` when too few of the points lie on the rows the model is given
@@ -514,4 +523,4 @@ def upsample_points(params, points, *, sensor, ratio: Optional[int] = None, step
     params, _ = prepare_model(params, geom)
     keys = scan_keys(key, [index])  # key None: the default key 0
     return upsample_clouds(params, [points], geom, steps=steps, samples=samples, keys=keys,
-                           min_known_fraction=min_known_fraction)[0]
+                           min_known_fraction=min_known_fraction, reading=reading)[0]

@@ -281,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--meta", metavar="JSON", help="Ouster capture (.pcap): the sensor's metadata json (its beam angles "
                    "define the sensor); Velodyne captures need none (the model is read from the packets)")
     u.add_argument("--samples", type=int, metavar="K", help="draw K >= 2 samples per scan: mean as output, per-point 'uncertainty' field")
+    u.add_argument("--dense", dest="reading", action="store_const", const="keep", default="drop",
+                   help="keep every generated point: no 'no return' where the model expects the sensor to see nothing "
+                   "(models that predict where returns are: regression, diffusion with a validity channel); default: "
+                   "drop those points, as the sensor would")  # fmt: skip
     u.add_argument("--batch-size", type=int, default=4, metavar="N", help="scans per sampler call (default 4)")
     u.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     u.add_argument("--report", action="store_true", help="--mode thin: print depth MAE of generated rows vs the scan")

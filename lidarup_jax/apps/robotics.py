@@ -72,7 +72,8 @@ def upsample_recording_command(args) -> int:
     try:
         summary = upsample_recording(
             params, src, dst, geom, topic=args.topic, output_topic=args.output_topic, replace=args.replace,
-            steps=args.steps, samples=args.samples, batch_size=args.batch_size, seed=args.seed, progress=bar.update,
+            steps=args.steps, samples=args.samples, batch_size=args.batch_size, seed=args.seed, reading=args.reading,
+            progress=bar.update,
             on_problem=lambda text: tqdm.write(f"{PROG}: {cli_message(text)}", file=sys.stderr),
             on_start=start)
     except RecordingError as exc:
@@ -201,7 +202,7 @@ def _upsample_revolutions(run: _CaptureRun, params, geom, meta, wanted) -> int:
             run.open()
             keys = scan_keys(base_key, [c.index for c in batch])
             clouds = upsample_clouds(params, [c.points for c in batch], geom, steps=args.steps, samples=args.samples or 1,
-                                     keys=keys, pad_to=args.batch_size)
+                                     keys=keys, pad_to=args.batch_size, reading=args.reading)
             run.write(batch, clouds, geom)
     except TruncatedCaptureError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)

@@ -140,7 +140,7 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
                 try:
                     keys = scan_keys(base_key, [item[0] for item in loaded])
                     clouds = upsample_clouds(params, [item[4] for item in loaded], geom, steps=args.steps, samples=k,
-                                             keys=keys, pad_to=batch)  # constant batch shape: one compilation
+                                             keys=keys, pad_to=batch, reading=args.reading)  # constant batch shape: one compilation
                 except (ValueError, OSError) as exc:
                     for item in loaded:
                         common.skip(item[1], exc)

@@ -181,7 +181,7 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, nois
     return (x, trajectory) if return_trajectory else x
 
 
-def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
+def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None, reading: str = "drop"):
     """Fill the pixels where `mask` is 1, keeping the others exactly.
 
     Args:
@@ -191,6 +191,7 @@ def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
       steps: reverse diffusion steps (the paper: 8).
       key: PRNG key (sample b uses fold_in(key, b)) or a (B,) array of per-sample keys;
         default `jax.random.key(DEFAULT_KEY_SEED)`.
+      reading: as for `upsample` ("drop" or "keep"; only a validity-channel model reads it).
     Returns:
       An image of the input's shape.
     """
@@ -204,7 +205,7 @@ def inpaint(params: ModelParams, image, mask, steps: int = 8, *, key=None):
         m = jnp.broadcast_to(m[None], x.shape[:3])
     if m.shape != x.shape[:3]:
         raise ValueError(f"mask: expected shape {x.shape[1:3]} or {x.shape[:3]}, got {tuple(m.shape)}")
-    out = sample_inpaint(params, x, m.astype(jnp.float32), per_sample_keys(key, x.shape[0]), steps=steps)
+    out = sample_inpaint(params, x, m.astype(jnp.float32), per_sample_keys(key, x.shape[0]), steps=steps, reading=reading)
     return out[0] if single else out
 
 
@@ -228,7 +229,7 @@ def _dense_from_sparse(params: ModelParams, sparse_img, ratio):
     return dense, mask, single, ratio
 
 
-def upsample(params: ModelParams, sparse_img, steps: int = 8, *, key=None, ratio: int | None = None):
+def upsample(params: ModelParams, sparse_img, steps: int = 8, *, key=None, ratio: int | None = None, reading: str = "drop"):
     """Upsample a sparse range image by an integer factor in rows.
 
     Args:
@@ -240,12 +241,15 @@ def upsample(params: ModelParams, sparse_img, steps: int = 8, *, key=None, ratio
         noise from fold_in(key, b), so results do not depend on how scans are batched. A (B,)
         array of keys gives each sample its own.
       ratio: the row factor r (inferred from the shapes when None).
+      reading: a model with a validity channel says "no return" where it expects none
+        ("drop", the sensor's look) or keeps every surface ("keep", a dense image); others
+        ignore it.
     Returns:
       (H, W, 2) or (B, H, W, 2); rows 0, r, 2r, ... equal the input bit for bit.
     """
     steps = _validate_steps(steps, where="upsample")
     dense, mask, single, _ = _dense_from_sparse(params, sparse_img, ratio)
-    out = sample_inpaint(params, dense, mask, per_sample_keys(key, dense.shape[0]), steps=steps)
+    out = sample_inpaint(params, dense, mask, per_sample_keys(key, dense.shape[0]), steps=steps, reading=reading)
     return out[0] if single else out
 
 
@@ -420,11 +424,13 @@ def repaint(
 # --------------------------------------------------------------------------------------------
 
 
-def upsample_samples(params: ModelParams, sparse_img, steps: int = 8, num_samples: int = 4, *, key=None, ratio=None):
+def upsample_samples(params: ModelParams, sparse_img, steps: int = 8, num_samples: int = 4, *, key=None, ratio=None,
+                     reading: str = "drop"):  # fmt: skip
     """K independent upsampled samples of each scan, drawn in ONE batched sampler call.
 
     Args:
-      sparse_img: (H/r, W, 2) or (B, H/r, W, 2) as for `upsample`; num_samples: K >= 1.
+      sparse_img: (H/r, W, 2) or (B, H/r, W, 2) as for `upsample`; num_samples: K >= 1;
+      reading: as for `upsample`.
     Returns:
       (K, B, H, W, 2) samples (B = 1 for a single image); known rows equal the input in all.
     """
@@ -435,5 +441,5 @@ def upsample_samples(params: ModelParams, sparse_img, steps: int = 8, num_sample
     tiled = jnp.tile(dense, (k, 1, 1, 1))
     # sample j of scan b uses fold_in(fold_in(key, b), j) (`keys.sample_keys`): independent of K's batching
     keys = jnp.swapaxes(sample_keys(per_sample_keys(key, b), k), 0, 1).reshape(-1)  # (K * B,), sample-major
-    out = sample_inpaint(params, tiled, jnp.tile(mask, (k, 1, 1)), keys, steps=steps)
+    out = sample_inpaint(params, tiled, jnp.tile(mask, (k, 1, 1)), keys, steps=steps, reading=reading)
     return out.reshape((k, b) + dense.shape[1:])

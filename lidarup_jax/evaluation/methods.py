@@ -10,7 +10,8 @@ which result entries it makes, which model it needs).
   (one entry ``"ours@N"`` per step count; N network evaluations), plus with ``samples = K >= 2``
   the mean of K samples (``"ours@N/mean{K}"``, `lidarup_jax.diffusion.summary.summarize_samples`)
   and with ``filter_std`` that mean with uncertain pixels dropped (``"ours@N/mean{K}/filtered"``,
-  `lidarup_jax.diffusion.summary.filter_uncertain`).
+  `lidarup_jax.diffusion.summary.filter_uncertain`), and with ``keep_reading`` the sample read
+  without drops (``"ours@N/keep"``; a validity-channel model keeps every generated surface).
 * ``regress`` — the supervised one-pass network (`lidarup_jax.regression`, the paper's group II):
   entry ``"regress"`` says "no return" where its validity probability is < 0.5, and
   ``"regress/keep"`` never drops a generated pixel (1 network evaluation each, no key).
@@ -143,6 +144,8 @@ def _ours_entries(settings) -> list:
     out = []
     for n in settings.steps:
         out.append((f"ours@{n}", {"method": "ours", "group": "diffusion", "steps": n, "nfe": n}))
+        if settings.keep_reading:
+            out.append((f"ours@{n}/keep", {"method": "ours", "group": "diffusion", "steps": n, "nfe": n, "reading": "keep"}))
         if settings.samples > 1:
             k = settings.samples
             info = {"method": "ours", "group": "diffusion", "steps": n, "nfe": n * k, "samples": k}
@@ -178,6 +181,11 @@ def _ours_predict(batch: Batch, settings, params) -> dict:
             num_samples=settings.samples,
         )[:nb]  # fmt: skip
         out.update(_summaries(f"ours@{steps}", samples, time.perf_counter() - t0, batch, settings))
+        if settings.keep_reading:
+            t0 = time.perf_counter()
+            kept = sample_ours(params, batch.padded(batch.gt), batch.padded(batch.indices), steps, ratio=settings.ratio,
+                               seed=settings.seed, reading="keep")[:nb]  # fmt: skip
+            out[f"ours@{steps}/keep"] = Prediction(kept[:, 0], time.perf_counter() - t0)
     return out
 
 

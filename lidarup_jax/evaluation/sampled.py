@@ -29,11 +29,11 @@ def _flat(known, mask, keys):
     return jnp.repeat(known, k, axis=0), jnp.repeat(mask, k, axis=0), keys.reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("steps",))
-def _ours_batch(params, known, mask, keys, *, steps: int):
+@functools.partial(jax.jit, static_argnames=("steps", "reading"))
+def _ours_batch(params, known, mask, keys, *, steps: int, reading: str = "drop"):
     b, k = keys.shape
     x, m, kk = _flat(known, mask, keys)
-    out = sampling.sample_inpaint(params, x, m, kk, steps=steps)  # each sample's noise: its own key
+    out = sampling.sample_inpaint(params, x, m, kk, steps=steps, reading=reading)  # each sample's noise: its own key
     return out.reshape((b, k) + known.shape[1:])
 
 
@@ -54,14 +54,16 @@ def _check_model(params, gt, where: str, what: str):
         )
 
 
-def sample_ours(params, gt, scan_indices, steps: int, *, ratio: int, seed: int = 0, num_samples: int = 1):
+def sample_ours(params, gt, scan_indices, steps: int, *, ratio: int, seed: int = 0, num_samples: int = 1,
+                reading: str = "drop"):  # fmt: skip
     """Upsample rows 0, r, 2r, … of each ground-truth scan with the conditional model.
 
     Args:
       params: conditional `ModelParams`.
       gt: (B, H, W, 2) normalised ground-truth images (only the kept rows are read).
       scan_indices: (B,) ints, each scan's index in its source (keys; see the module docstring).
-      steps: reverse steps; ratio: row factor; seed: base seed; num_samples: K.
+      steps: reverse steps; ratio: row factor; seed: base seed; num_samples: K;
+      reading: "drop" or "keep" for a model with a validity channel (`sampling.upsample`).
     Returns:
       (B, K, H, W, 2) float32 numpy samples; kept rows equal `gt` exactly.
     """
@@ -70,7 +72,7 @@ def sample_ours(params, gt, scan_indices, steps: int, *, ratio: int, seed: int =
     steps = positive_int(steps, "steps", where="sample_ours")
     known, mask = known_and_mask(gt, ratio)
     keys = scan_keys(seed, "ours", scan_indices, num_samples)
-    return np.asarray(_ours_batch(params, jnp.asarray(known), jnp.asarray(mask), keys, steps=steps))
+    return np.asarray(_ours_batch(params, jnp.asarray(known), jnp.asarray(mask), keys, steps=steps, reading=reading))
 
 
 def sample_r2dm(params, gt, scan_indices, *, ratio: int, seed: int = 0, steps: int = 32, resamples: int = 10, jump: int = 1):

@@ -33,6 +33,9 @@ class EvalSettings:
       max_scans: evaluate at most this many scans (the first ones).
       example_scans: keep the images of this many first scans for figures.
       workers: threads for the nearest-neighbour queries (−1: all cores).
+      keep_reading: also score ``ours`` read without drops (entries ``"ours@N/keep"``): for a
+        model with a validity channel, every generated surface kept (what the ``masked``
+        protocol rewards; `lidarup_jax.diffusion.validity`); for other models the same image.
     """
 
     ratio: int = 4
@@ -52,6 +55,7 @@ class EvalSettings:
     max_scans: Optional[int] = None
     example_scans: int = 3
     workers: int = 1
+    keep_reading: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "methods", tuple(self.methods))

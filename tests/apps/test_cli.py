@@ -481,3 +481,15 @@ def test_packaged_student_runs_with_its_own_step_count(tmp_path, capsys):
     rows_in, _, keep_in = pixel_indices(pts_in, get_sensor("hdl64e"))
     kept = pts_in[keep_in & (rows_in % 4 == 0)]
     np.testing.assert_array_equal(pts_out[: len(kept)], kept)
+
+
+def test_dense_keeps_the_points_a_model_would_drop(tmp_path, capsys):
+    """`--dense`: the regression model says "no return" nowhere on the generated rows, so the
+    dense cloud holds every point of the default one and more."""
+    outs = {}
+    for name, extra in (("sensor", ()), ("dense", ("--dense",))):
+        out = tmp_path / name
+        rc, _, err = run(capsys, "upsample", KITTI[0], "-o", out, "--model", "regression", "--mode", "thin", "--ratio", "4", *extra)
+        assert rc == 0, err
+        outs[name] = read_points(out / KITTI[0].name)
+    assert len(outs["dense"]) > len(outs["sensor"])

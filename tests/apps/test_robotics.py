@@ -24,7 +24,7 @@ def _revolutions():
 
 
 def _run(path):
-    args = SimpleNamespace(seed=0, batch_size=2, steps=2, samples=None, quiet=True, report=False)
+    args = SimpleNamespace(seed=0, batch_size=2, steps=2, samples=None, quiet=True, report=False, reading="drop")
     run = robotics._CaptureRun(args, path, get_sensor("hdl32e"), path.parent / "out", "ply", None)
     written = []
     run.open = lambda: None

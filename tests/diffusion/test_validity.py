@@ -94,3 +94,22 @@ def test_validity_term_trains_toward_the_true_returns():
     mse = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, objective="mse"))
     with pytest.raises(ValueError, match="l1_x0"):
         training.diffusion_loss(params.weights, params.coords, mse, images, mask, t, noise)
+
+
+def test_evaluation_scores_both_readings_of_a_validity_model():
+    """``keep_reading`` adds ``ours@N/keep``: for a validity model that differs from the drop
+    reading exactly where the model says "no return"."""
+    from lidarup_jax.data import sources
+    from lidarup_jax.evaluation import EvalSettings, evaluate
+
+    cfg = _validity_config()
+    params = init_params(cfg, jax.random.key(0))
+    # give the validity output a negative bias: the model then drops every generated pixel
+    w = params.weights
+    w = {**w, "out_conv": {**w["out_conv"], "bias": w["out_conv"]["bias"].at[2].set(-3.0)}}
+    params = params.replace(weights=w)
+    src = sources.SyntheticSource(2, seed=3, image_spec=cfg.image)
+    settings = EvalSettings(methods=("ours",), steps=(2,), keep_reading=True, point_metrics=False, batch_size=2)
+    res = evaluate(src, settings, params=params, progress=False).results["methods"]
+    drop, keep = res["ours@2"]["masked"], res["ours@2/keep"]["masked"]
+    assert keep["depth_mae_m"] < drop["depth_mae_m"]  # every dropped pixel costs its whole depth

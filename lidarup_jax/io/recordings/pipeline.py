@@ -98,6 +98,7 @@ class _Job:
     samples: Optional[int]
     batch_size: int
     base_key: object
+    reading: str = "drop"
 
     def deserialize(self, raw):
         ts = self.ts
@@ -171,7 +172,7 @@ class _Stream:
             keys = scan_keys(job.base_key, [b[1] for b in self.batch])
             clouds = upsample_clouds(job.params, [b[3].points for b in self.batch], job.geom, steps=job.steps,
                                      samples=job.samples or 1, keys=keys, pad_to=job.batch_size,
-                                     rows=[b[4] for b in self.batch])
+                                     rows=[b[4] for b in self.batch], reading=job.reading)
         dense = {b[0]: (b, c) for b, c in zip(self.batch, clouds)}
         for i, (conn, t, raw, extra) in enumerate(self.window):
             if conn.topic != job.topic or not job.replace or i not in dense:
@@ -237,7 +238,7 @@ def _copy(reader, stream: _Stream) -> None:
 
 def upsample_recording(params, src, dst, geom, *, topic: Optional[str] = None, output_topic: Optional[str] = None,
                        replace: bool = False, steps: int = 8, samples: Optional[int] = None, batch_size: int = 4,
-                       seed: int = 0, progress: Optional[Callable] = None,
+                       seed: int = 0, reading: str = "drop", progress: Optional[Callable] = None,
                        on_problem: Optional[Callable[[str], None]] = None,
                        on_start: Optional[Callable[[Optional[int]], None]] = None) -> Summary:
     """Upsample every PointCloud2 message of ``topic`` in a recording into a copy at ``dst``.
@@ -250,7 +251,8 @@ def upsample_recording(params, src, dst, geom, *, topic: Optional[str] = None, o
       topic: PointCloud2 topic (default: the only one). output_topic: default ``<topic>_dense``;
         replace: write the dense clouds on ``topic`` itself instead.
       steps, samples (K >= 2 adds 'uncertainty'), batch_size, seed: as for ``lidarup upsample``;
-        message i of the topic uses ``scan_keys(key(seed), [i])`` (independent of batching).
+        message i of the topic uses ``scan_keys(key(seed), [i])`` (independent of batching);
+        reading: "drop" or "keep" (`lidarup_jax.cloud.upsample_clouds`).
       progress: called with the number of messages done after each batch (e.g. tqdm.update).
       on_problem: called with each problem line as it happens.
       on_start: called once with the topic's message count (None when the input does not say).
@@ -278,7 +280,7 @@ def upsample_recording(params, src, dst, geom, *, topic: Optional[str] = None, o
     tmp = work / dst.name
     remove_path(work)
     work.mkdir(parents=True)
-    job = _Job(src, kind, ts, params, geom, topic, out_topic, replace, steps, samples, batch_size, jax.random.key(seed))
+    job = _Job(src, kind, ts, params, geom, topic, out_topic, replace, steps, samples, batch_size, jax.random.key(seed), reading)
     writer = None
     try:
         writer = open_copy_writer(tmp, kind, reader, ts)
