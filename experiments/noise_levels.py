@@ -26,6 +26,7 @@ from lidarup_jax import regression  # noqa: E402
 from lidarup_jax.data.parts import load_part  # noqa: E402
 from lidarup_jax.diffusion.prior import column_fill  # noqa: E402
 from lidarup_jax.evaluation.noise_levels import masked_depth_mae_m, x0_error_by_noise  # noqa: E402
+from lidarup_jax.geometry.projection import validity_threshold  # noqa: E402
 from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params  # noqa: E402
 
 LOGSNRS = (-10.0, -5.0, -2.0, 0.0, 2.0, 5.0, 8.0, 12.0)
@@ -52,6 +53,34 @@ def _models(specs):
     return out
 
 
+def fill_anatomy(images, mask, spec) -> dict:
+    """Where `fill`'s masked depth error lies (metres, on generated pixels whose truth has a
+    return): its mean, the share carried by pixels more than 10 % off and by pixels fill leaves
+    empty, and an oracle that picks per pixel the best of fill, the known row above and the one
+    below (what choosing the right surface at a depth edge could reach at most)."""
+    images, mask = np.asarray(images, np.float32), np.asarray(mask) > 0.5
+    thr = validity_threshold(spec)
+
+    def metres(d):
+        return np.where(d > thr, np.power(spec.max_depth + 1.0, (d + 1.0) * 0.5) - 1.0, 0.0)
+
+    fill = np.asarray(column_fill(images, mask.astype(np.float32), spec))
+    rows = np.arange(images.shape[1])
+    known_rows = np.flatnonzero(~mask[0, :, 0])
+    above = known_rows[np.clip(np.searchsorted(known_rows, rows, side="right") - 1, 0, None)]
+    below = known_rows[np.clip(np.searchsorted(known_rows, rows), None, len(known_rows) - 1)]
+    truth = metres(images[..., 0])
+    counted = mask & (images[..., 0] > thr)
+    err = {name: np.abs(metres(img) - truth)[counted] for name, img in
+           (("fill", fill[..., 0]), ("above", images[..., 0][:, above]), ("below", images[..., 0][:, below]))}  # fmt: skip
+    f = err["fill"]
+    far = f / np.maximum(truth[counted], 1e-6) > 0.1
+    empty = metres(fill[..., 0])[counted] == 0.0
+    return {"fill_m": float(f.mean()), "far_pixels": float(far.mean()), "far_share": float(f[far].sum() / f.sum()),
+            "empty_pixels": float(empty.mean()), "empty_share": float(f[empty].sum() / f.sum()),
+            "oracle_m": float(np.minimum(f, np.minimum(err["above"], err["below"])).mean())}  # fmt: skip
+
+
 def measure(models: dict, images, mask) -> dict:
     """{name: {λ: MAE}} for each diffusion model, plus the flat ``fill`` and ``regression``."""
     spec = next(iter(models.values())).config.image
@@ -59,7 +88,8 @@ def measure(models: dict, images, mask) -> dict:
     fill = masked_depth_mae_m(column_fill(images, mask, spec), images, mask, spec)
     reg = restore_params(default_checkpoint_path(model="regression"))
     keep = regression.predict_readings(reg, images, mask, (0.0,), regression.RegressionSettings())[0]
-    return {"models": rows, "fill": fill, "regression": masked_depth_mae_m(keep, images, mask, spec)}
+    return {"models": rows, "fill": fill, "regression": masked_depth_mae_m(keep, images, mask, spec),
+            "anatomy": fill_anatomy(images, mask, spec)}
 
 
 def write(results: dict, out: Path, part: str, n_scans: int) -> None:
@@ -86,6 +116,15 @@ def write(results: dict, out: Path, part: str, n_scans: int) -> None:
              head, "|:--|" + "--:|" * len(LOGSNRS)]  # fmt: skip
     for name, errs in results["models"].items():
         lines.append(f"| {name} | " + " | ".join(f"{errs[lam]:.3f}" for lam in LOGSNRS) + " |")
+    a = results["anatomy"]
+    lines += ["", "## Where fill's error lies", "",
+              f"On the same pixels `fill` scores {a['fill_m']:.3f} m. Pixels more than 10 % off (the wrong surface at a",
+              f"depth edge) are {a['far_pixels']:.1%} of them and carry {a['far_share']:.0%} of the error; pixels fill leaves",
+              f"empty though the truth has a return (no valid known neighbour in the column) are {a['empty_pixels']:.1%}",
+              f"and carry {a['empty_share']:.0%}. An oracle that picks per pixel the best of fill, the known row above and",
+              f"the one below scores {a['oracle_m']:.3f} m ({a['oracle_m'] / a['fill_m']:.2f}× fill): choosing the right",
+              "surface alone cannot reach 0.8× fill; the rest must come from filling the empty pixels and from",
+              "surfaces that are neither neighbour."]  # fmt: skip
     out.write_text("\n".join(lines) + "\n")
 
 

@@ -62,7 +62,7 @@ from lidarup_jax.model.config import Config, config_from_dict, config_to_dict, l
 from lidarup_jax.regression import RegressionSettings, draw_batch
 
 __all__ = ["CampaignPlan", "CampaignError", "load_plan", "work_dir", "build_config", "campaign_train_step",
-           "read_curve", "best_score", "fill_scores", "campaign_status", "run_campaign", "PID_FILE"]  # fmt: skip
+           "read_curve", "best_entry", "best_score", "fill_scores", "campaign_status", "run_campaign", "PID_FILE"]  # fmt: skip
 
 PID_FILE = "RUNNING.pid"
 SCORE_KEY = "masked_depth_mae_m"  # what "best on validation" means (`best_score`)
@@ -87,7 +87,7 @@ class CampaignPlan:
         holds the plan file); gather_from: where to gather them from when missing.
       split: a split file (None: the packaged `lidarup_jax/data/kitti_split.tsv`).
       eval_every: steps between validations (and checkpoints); eval_steps: sampler step counts
-        scored on validation (the first decides "best").
+        scored on validation ("best" is the lowest masked MAE of any of them: `best_entry`).
       checkpoint_every: steps between checkpoints that are not validations (0: only at
         validations and at the end).
       stop_at_step, max_cpu_hours: end this process there (a trial's budget); None: no limit.
@@ -263,14 +263,20 @@ def _entry(steps: int, reading: str = "drop") -> str:
     return f"ours@{steps}" + ("" if reading == "drop" else f"/{reading}")
 
 
-def best_score(row: dict, plan: CampaignPlan) -> Optional[float]:
-    """A validation row's score for "best": the masked depth MAE at the plan's first step count,
-    read without drops when the model has a validity channel (the ``masked`` protocol's reading)."""
+def best_entry(row: dict, plan: CampaignPlan) -> Optional[str]:
+    """The entry of a validation row that "best" is judged by: of the plan's step counts, the one
+    with the lowest masked depth MAE, read without drops when the model has a validity channel
+    (the ``masked`` protocol's reading); None for fill's opening row."""
     scores = row.get("scores", {})
-    for name in (_entry(plan.eval_steps[0], "keep"), _entry(plan.eval_steps[0])):
-        if name in scores:
-            return scores[name][SCORE_KEY]
-    return None
+    candidates = [n for s in plan.eval_steps for n in (_entry(s, "keep"), _entry(s)) if n in scores]
+    keep = [n for n in candidates if n.endswith("/keep")] or candidates
+    return min(keep, key=lambda n: scores[n][SCORE_KEY]) if keep else None
+
+
+def best_score(row: dict, plan: CampaignPlan) -> Optional[float]:
+    """A validation row's score for "best": `best_entry`'s masked depth MAE."""
+    name = best_entry(row, plan)
+    return None if name is None else row["scores"][name][SCORE_KEY]
 
 
 def _best(curve: list[dict], plan: CampaignPlan) -> Optional[dict]:
@@ -361,7 +367,7 @@ class _Run:
         _append_jsonl(self.wd / "curve.jsonl", row)
         if best is None or best_score(row, self.plan) < best_score(best, self.plan):
             save_checkpoint(self.wd / "best", params, step=step, extra={"campaign": self.plan.name, "scores": scores})
-            _write_text(self.wd / "best" / "scores.json", json.dumps({"step": step, **scores}, indent=1))
+            _write_text(self.wd / "best" / "scores.json", json.dumps({"step": step, "entry": best_entry(row, self.plan), **scores}, indent=1))
         self.log("val " + json.dumps(row))
         return row
 
@@ -422,7 +428,7 @@ def run_campaign(plan: CampaignPlan, log: Callable[[str], None] = print, handle_
         _append_jsonl(wd / "periods.jsonl", {
             "first_step": first, "last_step": step, "stop": reason, "cpu_s": round(run.cpu_s() - run.cpu_before, 1),
             "cpu_hours_total": round(run.cpu_s() / 3600, 4), "ended": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "best_step": best["step"] if best else None,
+            "best_step": best["step"] if best else None, "best_entry": best_entry(best, plan) if best else None,
             "best_score": best_score(best, plan) if best else None})  # fmt: skip
     finally:
         pid_path.unlink(missing_ok=True)
