@@ -117,18 +117,24 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 
 
-def student_steps() -> int:
-    """The step count the packaged student was distilled for (its config's ``sample_steps``)."""
+def model_steps(model: str, checkpoint=None) -> int:
+    """The step count a packaged model (or ``checkpoint``) samples with by default: its config's
+    ``sample_steps`` (8 for a model trained with the paper's configs; the student's distilled
+    count; the step count a campaign chose on validation)."""
+    path = checkpoint if checkpoint is not None else default_checkpoint_path(model=model)
     try:
         with quiet_absl():
-            return int(read_meta(default_checkpoint_path(model="student"))["config"]["sample_steps"])
+            return int(read_meta(path)["config"].get("sample_steps", 8))
     except (FileNotFoundError, ValueError, KeyError) as exc:
-        raise CLIError(f"--model student: {one_line(exc)}") from None
+        if checkpoint is not None:
+            return 8  # restoring it reports what is wrong with it
+        raise CLIError(f"--model {model}: {one_line(exc)}") from None
 
 
 def _cmd_upsample(args) -> int:
-    if args.steps is None:  # the packaged student samples with the step count it was distilled for
-        args.steps = student_steps() if args.model == "student" and args.checkpoint is None else 8
+    if args.steps is None and args.model != "regression":  # the model's own step count (its config's sample_steps)
+        args.steps = model_steps(args.model, args.checkpoint)
+    args.steps = 8 if args.steps is None else args.steps
     if args.model == "regression" and args.samples:
         raise CLIError("--samples: the regression model is deterministic (one network pass); leave --samples out")
     if any(is_capture(p) for p in args.inputs):  # Velodyne / Ouster .pcap: decoded into revolutions
@@ -275,8 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--sensor", default="hdl64e", help=f"sensor preset: {sensors} (default hdl64e)")
     u.add_argument("--ratio", type=int, help="row upsampling factor r (default: sparse mode model rows / sensor beams, "
                    "thin mode the model's evaluation ratio, 4 for the paper's configs)")
-    u.add_argument("--steps", type=int, default=None, help="reverse diffusion steps (default 8; --model student: the "
-                   "student's own step count)")
+    u.add_argument("--steps", type=int, default=None, help="reverse diffusion steps (default: the model's own step "
+                   "count, its config's sample_steps: 8 for the paper's configs, the student's distilled count)")
     u.add_argument("--format", choices=OUTPUT_FORMATS, help="output format (default: the input's; nuScenes .pcd.bin -> KITTI .bin)")
     u.add_argument("--meta", metavar="JSON", help="Ouster capture (.pcap): the sensor's metadata json (its beam angles "
                    "define the sensor); Velodyne captures need none (the model is read from the packets)")
