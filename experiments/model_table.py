@@ -46,7 +46,7 @@ END_MARKER = "<!-- model-table:end -->"
 COMMAND = "python -m experiments.model_table --data-dir data/real"
 GATHER = "python -m experiments.gather_real --from ../shared/data/lidar --to data/real"
 RATIO = 4
-ENTRIES = ("diffusion", "regression", "student", "fill", "bilinear")
+ENTRIES = ("diffusion", "diffusion/dense", "regression", "regression/dense", "student", "fill", "bilinear")
 
 
 def labels(steps: dict) -> dict:
@@ -54,7 +54,8 @@ def labels(steps: dict) -> dict:
     def n(e):
         return f"{steps[e]} step" + ("s" if steps[e] != 1 else "")
 
-    return {"diffusion": f"diffusion (default), {n('diffusion')}", "regression": "`--model regression` (one pass)",
+    return {"diffusion": f"diffusion (default), {n('diffusion')}", "diffusion/dense": f"diffusion `--dense`, {n('diffusion')}",
+            "regression": "`--model regression` (one pass)", "regression/dense": "`--model regression --dense`",
             "student": f"`--model student` ({n('student')})", "fill": "`fill` (validity-aware linear)", "bilinear": "bilinear"}  # fmt: skip
 
 # (protocol, metric, column title, format) of docs/models.md; README shows the first three
@@ -117,7 +118,9 @@ def load_models(args) -> dict:
 
 
 def _steps(models) -> dict:
-    return {"diffusion": 8, "student": int(models["student"].config.sample_steps)}
+    """Each sampled model's own step count (its config's ``sample_steps``, as `lidarup upsample` uses)."""
+    steps = {e: int(models[e].config.sample_steps) for e in ("diffusion", "student")}
+    return {**steps, "diffusion/dense": steps["diffusion"]}
 
 
 def make_predict(models: dict, spec):
@@ -134,9 +137,13 @@ def make_predict(models: dict, spec):
     def predict(gt, mask, r0, scan_indices):
         keys = scan_keys(0, "ours", list(scan_indices))[:, 0]  # as experiments.evaluate draws "ours"
         settings = regression.RegressionSettings(ratio=RATIO)
+        dense = regression.RegressionSettings(ratio=RATIO, drop_threshold=0.0)
         return {
             "diffusion": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys),
+            "diffusion/dense": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys,
+                                                reading="keep"),  # fmt: skip
             "regression": regression.predict_dense(models["regression"], gt, mask, settings),
+            "regression/dense": regression.predict_dense(models["regression"], gt, mask, dense),
             "student": sampling.inpaint(models["student"], gt, mask, steps=steps["student"], key=keys),
             "fill": column_fill(gt, mask, spec),
             "bilinear": offset_interpolation(jnp.asarray(gt), RATIO, r0, "bilinear", spec),
@@ -166,6 +173,9 @@ def time_entries(models: dict, sparse: np.ndarray, repeats: int = 5) -> dict:
         "bilinear": lambda: baselines.interpolate_rows(sparse, RATIO, "bilinear", spec=spec),
     }
     out = {}
+    calls["diffusion/dense"] = lambda: lj.upsample(models["diffusion"], sparse, steps=steps["diffusion"], reading="keep")
+    calls["regression/dense"] = lambda: regression.predict(models["regression"], sparse, ratio=RATIO,
+                                                           settings=regression.RegressionSettings(ratio=RATIO, drop_threshold=0.0))
     for name, call in calls.items():
         jax.block_until_ready(call())  # compile
         times = []
@@ -228,9 +238,11 @@ def models_markdown(results: dict, times: dict, machine: str, names: list, load:
         lines.append(f"| {titles[e]} | " + " | ".join(cells) + f" | {_seconds(times[e])} |")
     lines += [
         "",
-        "What each entry is, as `lidarup upsample` runs it: the default is the diffusion model at 8 steps;",
+        f"What each entry is, as `lidarup upsample` runs it: the default is the diffusion model at its own step count ({steps['diffusion']});",
         "`--model regression` is one network pass that leaves a pixel empty where it predicts no return",
-        f"(probability under 0.5); `--model student` is the student distilled from the diffusion model, sampled at its own step count ({steps['student']});",
+        "(probability under 0.5); `--dense` keeps every generated point instead (a model with a validity output:",
+        "the regression model, a diffusion model with a validity channel; the others are unchanged by it);",
+        f"`--model student` is the student distilled from the diffusion model, sampled at its own step count ({steps['student']});",
         "`fill` and bilinear are interpolations (`python -m experiments.evaluate --methods fill bilinear`).",
         "",
         "## Time per scan",
