@@ -5,6 +5,7 @@
     python -m experiments.campaign stop   --plan campaigns/x0l1.json   # SIGTERM: checkpoint, then exit
     python -m experiments.campaign run    --plan campaigns/x0l1.json   # the same training in the foreground
     python -m experiments.campaign report                              # docs/campaign.md + its figure
+    python -m experiments.campaign export --plan campaigns/x0l1v.json --to DIR   # the best weights, to ship
 
 ``start`` launches ``run`` as a detached process at nice 10, its output in
 ``campaigns/<name>/log.txt`` (not committed), and returns once ``RUNNING.pid`` is there. Commit
@@ -24,7 +25,15 @@ import sys
 import time
 from pathlib import Path
 
-from lidarup_jax.fitting.campaign import PID_FILE, CampaignError, campaign_status, load_plan, run_campaign, work_dir
+from lidarup_jax.fitting.campaign import (
+    PID_FILE,
+    CampaignError,
+    campaign_status,
+    export_best,
+    load_plan,
+    run_campaign,
+    work_dir,
+)
 
 from experiments import campaign_report
 
@@ -34,10 +43,12 @@ STOP_WAIT_S = 300  # how long `stop` waits for the checkpoint after SIGTERM
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.campaign", description=__doc__.split("\n\n")[0])
-    p.add_argument("command", choices=("start", "resume", "run", "status", "stop", "report"),
+    p.add_argument("command", choices=("start", "resume", "run", "status", "stop", "report", "export"),
                    help="resume is start; run trains in the foreground")  # fmt: skip
     p.add_argument("--plan", action="append", default=[], help="campaigns/<name>.json (report: default every campaigns/*.json and campaigns/trials/*.json)")
     p.add_argument("--out", default="docs/campaign.md", help="report: the markdown page (its figure goes to docs/figures/)")
+    p.add_argument("--to", default=None, metavar="DIR", help="export: where the best-on-validation model goes "
+                   "(e.g. lidarup_jax/assets/default_model to ship it)")  # fmt: skip
     return p
 
 
@@ -120,8 +131,13 @@ def main(argv=None) -> int:
             out = campaign_report.write_report(plans, Path(args.out))
             log(f"wrote {out}")
             return 0
-        if len(plans) != 1 and args.command in ("run",):
-            raise CampaignError("run takes one --plan")
+        if len(plans) != 1 and args.command in ("run", "export"):
+            raise CampaignError(f"{args.command} takes one --plan")
+        if args.command == "export":
+            if not args.to:
+                raise CampaignError("export needs --to DIR")
+            log(f"exported {plans[0].name}'s best weights to {export_best(plans[0], args.to)}")
+            return 0
         rc = 0
         for plan in plans:
             if args.command in ("start", "resume"):

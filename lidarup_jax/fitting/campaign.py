@@ -57,12 +57,12 @@ from lidarup_jax.evaluation.keys import scan_keys
 from lidarup_jax.evaluation.offsets import score_offsets
 from lidarup_jax.fitting.fit import sigterm_flag
 from lidarup_jax.io.fileio import atomic_write
-from lidarup_jax.model.checkpoint import TrainCheckpointer, save_checkpoint
+from lidarup_jax.model.checkpoint import TrainCheckpointer, restore_params, save_checkpoint
 from lidarup_jax.model.config import Config, config_from_dict, config_to_dict, load_config
 from lidarup_jax.regression import RegressionSettings, draw_batch
 
 __all__ = ["CampaignPlan", "CampaignError", "load_plan", "work_dir", "build_config", "campaign_train_step",
-           "read_curve", "best_entry", "best_score", "fill_scores", "campaign_status", "run_campaign", "PID_FILE"]  # fmt: skip
+           "read_curve", "best_entry", "best_score", "fill_scores", "campaign_status", "run_campaign", "export_best", "PID_FILE"]  # fmt: skip
 
 PID_FILE = "RUNNING.pid"
 SCORE_KEY = "masked_depth_mae_m"  # what "best on validation" means (`best_score`)
@@ -296,6 +296,25 @@ def campaign_status(plan: CampaignPlan) -> dict:
     return {"name": plan.name, "work_dir": str(wd), "step": periods[-1]["last_step"] if periods else 0,
             "cpu_hours": periods[-1]["cpu_hours_total"] if periods else 0.0, "running_pid": pid,
             "last": curve[-1] if curve else None, "best": _best(curve, plan), "periods": periods}  # fmt: skip
+
+
+def export_best(plan: CampaignPlan, dest) -> Path:
+    """Write the campaign's best-on-validation EMA weights as an inference bundle at ``dest``,
+    with ``config.sample_steps`` set to the step count that scored best (`best_entry`), so that
+    ``lidarup upsample --checkpoint dest`` samples with it. Raises CampaignError before the first
+    validation."""
+    best_dir = work_dir(plan) / "best"
+    scores_path = best_dir / "scores.json"
+    if not scores_path.is_file():
+        raise CampaignError(f"{plan.name}: no validated weights yet ({scores_path} is missing)")
+    scores = json.loads(scores_path.read_text())
+    params = restore_params(best_dir)
+    entry = scores.get("entry") or best_entry({"scores": scores}, plan)
+    steps = int(entry.split("@")[1].split("/")[0])
+    params = params.replace(config=dataclasses.replace(params.config, sample_steps=steps))
+    extra = {"campaign": plan.name, "step": scores["step"], "chosen_on_validation": entry,
+             "validation": {k: v for k, v in scores.items() if k.startswith("ours")}}  # fmt: skip
+    return save_checkpoint(dest, params, step=int(scores["step"]), extra=extra)
 
 
 def _ensure_data(plan: CampaignPlan, log) -> Path:

@@ -75,6 +75,10 @@ def test_campaign_resumes_exactly_and_keeps_one_checkpoint(tmp_path):
     assert status["cpu_hours"] > 0 and status["best"] is not None
     best = restore_params(wd / "best")
     assert best.config.diffusion.prediction == "x0"
+    shipped = restore_params(campaign.export_best(plan, tmp_path / "ship"))
+    assert shipped.config.sample_steps == 2 and shipped.config.model == best.config.model  # the plan scores 2 steps
+    for x, y in zip(_leaves(shipped.weights), _leaves(best.weights)):
+        np.testing.assert_array_equal(x, y)
     # the same five steps in one period give the same weights
     other = tmp_path / "straight"
     other.mkdir()
