@@ -7,7 +7,7 @@ The scan is SemanticKITTI 000720 (``tests/fixtures/lidar/semantickitti_hdl64e/00
 ``val`` scan of the scene split (``lidarup_jax/data/kitti_split.tsv``): no model was trained on
 it. Rows 0, 4, 8, ... of its 64 x 1024 range image are the input; the shipped diffusion model
 (``restore_params(default_checkpoint_path())``) generates the rest with
-``upsample(params, sparse, steps=8)`` (seed 0, deterministic). Top: bird's-eye views of input,
+``upsample(params, sparse, steps=N)`` at the model's own step count N (seed 0, deterministic). Top: bird's-eye views of input,
 output and truth; below: their depth images. The title carries the depth MAE of the generated
 rows where the truth has a return (the ``masked`` protocol of ``docs/evaluation.md``).
 """
@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
     p.add_argument("--scan", default=str(DEFAULT_SCAN), help="a dense 64-beam KITTI .bin scan (not a train scan)")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="PNG to write")
-    p.add_argument("--steps", type=int, default=8, help="reverse diffusion steps")
+    p.add_argument("--steps", type=int, default=None, help="reverse diffusion steps (default: the model's own, its sample_steps)")
     p.add_argument("--extent", type=float, default=32.0, help="bird's-eye half-width [m]")
     return p
 
@@ -72,9 +72,11 @@ def _depth_strips(fig, images: dict, spec) -> None:
     cb.ax.tick_params(labelsize=7)
 
 
-def make_figure(scan: Path, steps: int = 8, extent: float = 32.0):
-    """(Figure, masked depth MAE [m] of the generated rows) for one dense scan."""
+def make_figure(scan: Path, steps: int | None = None, extent: float = 32.0):
+    """(Figure, masked depth MAE [m] of the generated rows) for one dense scan; ``steps`` None:
+    the shipped model's own step count."""
     params = lj.restore_params(lj.default_checkpoint_path())
+    steps = int(params.config.sample_steps) if steps is None else steps
     spec = params.config.image
     truth = lj.scan_to_image(read_points(scan), spec)  # (64, 1024, 2)
     sparse = truth[::RATIO]  # a 16-beam scan
