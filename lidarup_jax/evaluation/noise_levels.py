@@ -20,6 +20,7 @@ import numpy as np
 
 from lidarup_jax.diffusion import schedule
 from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
+from lidarup_jax.diffusion.validity import add_validity
 from lidarup_jax.geometry.projection import validity_threshold
 from lidarup_jax.model.denoiser import denoise
 from lidarup_jax.model.params import ModelParams
@@ -43,14 +44,17 @@ def masked_depth_mae_m(pred, gt, mask, spec) -> float:
 @jax.jit
 def _x0_at(params: ModelParams, images, mask, logsnr, noise):
     cfg = params.config
+    truth = images
+    if cfg.model.validity_channel:  # scored without drops: the depth of every generated surface
+        images = add_validity(images, cfg.image)
     prior = compute_prior(cfg.model.prior, images, mask, cfg.image)
     x0 = residual(images, prior)
     lam = jnp.full((images.shape[0],), logsnr, jnp.float32)
     x_t = jnp.where(mask[..., None] > 0.5, schedule.q_sample(x0, lam, noise), x0)
     out = denoise(params, x_t, lam, prior=prior)
     x0_hat = schedule.x0_from_output(out, x_t, lam, cfg.diffusion.prediction, residual_clip(prior, True))
-    pred = compose(x0_hat, prior, clamp=True)
-    return jnp.where(mask[..., None] > 0.5, pred, images)
+    pred = compose(x0_hat, prior, clamp=True)[..., :2]
+    return jnp.where(mask[..., None] > 0.5, pred, truth)
 
 
 def x0_error_by_noise(params: ModelParams, images, mask, logsnrs, key, batch_size: int = 2) -> dict:
@@ -68,7 +72,8 @@ def x0_error_by_noise(params: ModelParams, images, mask, logsnrs, key, batch_siz
         preds = []
         for start in range(0, images.shape[0], batch_size):
             x, m = images[start:start + batch_size], mask[start:start + batch_size]
-            noise = jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, i), start), x.shape, jnp.float32)
+            noise = jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, i), start),
+                                      x.shape[:3] + (params.config.model.data_channels,), jnp.float32)
             preds.append(np.asarray(_x0_at(params, x, m, jnp.float32(lam), noise)))
         out[float(lam)] = masked_depth_mae_m(np.concatenate(preds), images, mask, params.config.image)
     return out
