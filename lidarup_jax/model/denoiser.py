@@ -31,7 +31,8 @@ import numpy as np
 from lidarup_jax.geometry.projection import ray_angles
 from lidarup_jax.model.config import Config, ModelConfig
 from lidarup_jax.model.params import ModelParams, nest_flat_dict
-from lidarup_jax.model.unet import WINOGRAD_COLLECTION, EfficientUNet, level_channels, winograd_planes_tree
+from lidarup_jax.model.cpu_conv import WINOGRAD_COLLECTION, winograd_planes_tree
+from lidarup_jax.model.unet import EfficientUNet, level_channels
 
 __all__ = [
     "build_unet",
