@@ -34,6 +34,7 @@ def micro_params():
 # order changes; a file missing from the list runs after these, in collection order.
 LONGEST_FIRST = (
     "diffusion/test_training.py",  # 180
+    "fitting/test_campaign.py",  # 110 (subprocesses: start / stop / report)
     "experiments/test_train.py",  # 173
     "diffusion/test_sampling.py",  # 94
     "diffusion/test_sampling_parity.py",  # 65
@@ -44,6 +45,7 @@ LONGEST_FIRST = (
     "experiments/test_regress.py",  # 37
     "diffusion/test_masks.py",  # 36
     "experiments/test_distill.py",  # 33
+    "model/test_cpu_conv.py",  # 60
     "model/test_unet.py",  # 30
     "evaluation/test_running.py",  # 27
     "model/test_model.py",  # 25

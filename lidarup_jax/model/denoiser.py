@@ -205,9 +205,10 @@ def precompute_winograd_planes(params: ModelParams) -> dict:
 
     Returns:
       A nested dict mirroring ``params.weights`` with a (36, C, O) float32 ``planes`` leaf per such
-      conv (config c: 420 MB); ``{}`` for bfloat16 compute, which never takes Winograd.
+      conv (config c: 420 MB); ``{}`` for bfloat16 compute, which never takes Winograd, and for
+      ``conv_kernels="xla"``, which never reads them.
     """
-    if params.config.model.compute_dtype != "float32":
+    if params.config.model.compute_dtype != "float32" or params.config.model.conv_kernels == "xla":
         return {}
     return winograd_planes_tree(params.weights)
 

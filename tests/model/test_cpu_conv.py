@@ -385,3 +385,18 @@ def test_conv_kernels_config_field():
     assert config_from_dict(config_to_dict(cfg)) == cfg
     with pytest.raises(ValueError, match="conv_kernels"):
         ModelConfig(conv_kernels="winograd")
+
+
+def test_no_winograd_planes_are_computed_for_the_xla_switch():
+    import dataclasses
+
+    from helpers import micro_config
+    from lidarup_jax.model.denoiser import init_params, precompute_winograd_planes
+
+    from lidarup_jax.model.config import ModelConfig
+
+    wide = ModelConfig(base_channels=128, channel_multipliers=(1,), num_res_blocks=1, attention_levels=(False,))
+    cfg = dataclasses.replace(micro_config("c"), model=wide)
+    assert precompute_winograd_planes(init_params(cfg, jax.random.key(0)))  # 128-channel 3x3 convs: planes
+    xla = dataclasses.replace(cfg, model=dataclasses.replace(wide, conv_kernels="xla"))
+    assert precompute_winograd_planes(init_params(xla, jax.random.key(0))) == {}
