@@ -104,7 +104,7 @@ def stop(plan, log=print) -> int:
 
 def _status_lines(plan) -> list[str]:
     s = campaign_status(plan)
-    lines = [f"{s['name']}: step {s['step']}, {s['cpu_hours']:.2f} CPU hours, {len(s['periods'])} period(s), "
+    lines = [f"{s['name']}: step {s['step']}, {s['cpu_hours']:.2f} CPU hours, {len(s['periods'])} period(s) ended, "
              + (f"running as PID {s['running_pid']}" if _pid(plan) else "not running")]  # fmt: skip
     for label in ("last", "best"):
         row = s[label]

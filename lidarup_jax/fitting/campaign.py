@@ -293,8 +293,10 @@ def campaign_status(plan: CampaignPlan) -> dict:
     periods = [json.loads(x) for x in periods_path.read_text().splitlines() if x.strip()] if periods_path.exists() else []
     pid_path = wd / PID_FILE
     pid = int(pid_path.read_text().strip() or 0) if pid_path.exists() else None
-    return {"name": plan.name, "work_dir": str(wd), "step": periods[-1]["last_step"] if periods else 0,
-            "cpu_hours": periods[-1]["cpu_hours_total"] if periods else 0.0, "running_pid": pid,
+    # a running period has not written its line yet: its validations say how far it got
+    step = max([p["last_step"] for p in periods[-1:]] + [r["step"] for r in curve[-1:]] + [0])
+    cpu = max([p["cpu_hours_total"] for p in periods[-1:]] + [r["cpu_hours"] for r in curve[-1:]] + [0.0])
+    return {"name": plan.name, "work_dir": str(wd), "step": step, "cpu_hours": cpu, "running_pid": pid,
             "last": curve[-1] if curve else None, "best": _best(curve, plan), "periods": periods}  # fmt: skip
 
 
