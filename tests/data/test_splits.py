@@ -71,7 +71,8 @@ def test_a_subset_spreads_over_the_scenes(tmp_path):
     assert names(5) == ["s0.bin", "s1.bin", "s3.bin", "s4.bin", "s5.bin"]
     assert names(6) == [f"s{i}.bin" for i in range(6)]
     packaged = [e for e in splits.read_split() if e.part == "train"]
-    assert len({e.scene for e in splits.spread_over_scenes(packaged, 4)}) == len({e.scene for e in packaged})
+    scenes = {e.scene for e in packaged}
+    assert {e.scene for e in splits.spread_over_scenes(packaged, len(scenes))} == scenes  # one scan of each scene
     for bad in (0, 7):
         with pytest.raises(splits.SplitError, match="spread_over_scenes: count must be 1..6"):
             splits.split_files("train", tmp_path, entries=entries, count=bad)
