@@ -8,10 +8,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 # the pages whose links are checked: README and the docs pages written for it
-PAGES = ["README.md"] + [f"docs/{n}.md" for n in ("models", "training", "data", "evaluation", "fidelity", "robotics", "speed")]
-# pages another command writes, linked before their first run: a missing one is allowed only while
-# the script that writes it exists (remove an entry once its page is committed)
-WRITTEN_BY = {"docs/campaign.md": "experiments/campaign.py"}
+PAGES = ["README.md"] + [f"docs/{n}.md" for n in ("models", "training", "data", "evaluation", "fidelity", "robotics", "speed",
+                                                  "campaign", "noise_levels")]
 LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 
 
@@ -32,16 +30,13 @@ def test_link_parser_finds_relative_links_only():
     assert relative_links(text) == ["docs/a.png", "docs/b.md"]
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if (REPO / p).exists()])
+@pytest.mark.parametrize("page", PAGES)
 def test_every_relative_link_resolves(page):
     path = REPO / page
     missing = []
     for t in relative_links(path.read_text()):
         target = path.parent / t
-        if target.exists():
-            continue
-        writer = WRITTEN_BY.get(target.resolve().relative_to(REPO).as_posix()) if target.resolve().is_relative_to(REPO) else None
-        if writer is None or not (REPO / writer).exists():
+        if not target.exists():
             missing.append(t)
     assert not missing, f"{page}: links to missing files {missing}"
 

@@ -124,7 +124,7 @@ def test_v_prediction_round_trip_and_weight():
     np.testing.assert_array_equal(np.asarray(diffusion.loss_weight(lams, None, "v")), 1.0)
     np.testing.assert_array_equal(np.asarray(diffusion.loss_weight(lams, g, "eps")), np.asarray(diffusion.min_snr_weight(lams, g)))
     with pytest.raises(ValueError, match="unknown prediction"):
-        diffusion.loss_weight(lams, g, "x0")
+        diffusion.loss_weight(lams, g, "x1")
 
 
 def test_x0_prediction_round_trip_and_weight():
