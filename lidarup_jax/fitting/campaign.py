@@ -303,7 +303,8 @@ def campaign_status(plan: CampaignPlan) -> dict:
 def export_best(plan: CampaignPlan, dest) -> Path:
     """Write the campaign's best-on-validation EMA weights as an inference bundle at ``dest``,
     with ``config.sample_steps`` set to the step count that scored best (`best_entry`), so that
-    ``lidarup upsample --checkpoint dest`` samples with it. Raises CampaignError before the first
+    ``lidarup upsample --checkpoint dest`` samples with it, and the train part's files (path in
+    the gathered folder, SHA-256, scene) recorded. Raises CampaignError before the first
     validation."""
     best_dir = work_dir(plan) / "best"
     scores_path = best_dir / "scores.json"
@@ -314,8 +315,10 @@ def export_best(plan: CampaignPlan, dest) -> Path:
     entry = scores.get("entry") or best_entry({"scores": scores}, plan)
     steps = int(entry.split("@")[1].split("/")[0])
     params = params.replace(config=dataclasses.replace(params.config, sample_steps=steps))
+    train = [e for e in splits.read_split(plan.split) if e.part == "train"]
     extra = {"campaign": plan.name, "step": scores["step"], "chosen_on_validation": entry,
-             "validation": {k: v for k, v in scores.items() if k.startswith("ours")}}  # fmt: skip
+             "validation": {k: v for k, v in scores.items() if k.startswith("ours")},
+             "training_files": [{"path": e.file, "sha256": e.sha256, "scene": e.scene} for e in train]}  # fmt: skip
     return save_checkpoint(dest, params, step=int(scores["step"]), extra=extra)
 
 

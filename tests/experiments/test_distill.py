@@ -79,7 +79,9 @@ def test_distill_resume_validate_export(setup, capsys):
 def test_packaged_student_keeps_known_rows():
     student = restore_params(default_checkpoint_path(model="student"))
     teacher = restore_params(default_checkpoint_path())
-    assert student.config.model == teacher.config.model and student.config.image == teacher.config.image
+    # the student was distilled from the previous shipped diffusion model (v-prediction, two
+    # channels); it shares the image geometry of today's default model
+    assert student.config.image == teacher.config.image and student.config.model.data_channels == 2
     n = student.config.sample_steps
     assert n in (1, 2)
     spec = student.config.image

@@ -378,7 +378,7 @@ def test_xla_switch_gives_the_same_network_and_gradients():
 def test_conv_kernels_config_field():
     """"auto" by default, so a config stored before the field existed (the shipped checkpoints')
     loads with today's kernels; "xla" round-trips; other values are refused."""
-    stored = read_meta(default_checkpoint_path())["config"]
+    stored = read_meta(default_checkpoint_path(model="regression"))["config"]  # written before conv_kernels existed
     assert "conv_kernels" not in stored["model"]
     assert config_from_dict(stored).model.conv_kernels == "auto"
     cfg = Config(model=dataclasses.replace(SWITCH, conv_kernels="xla"))
