@@ -85,7 +85,7 @@ def make_figure(scan: Path, steps: int | None = None, extent: float = 32.0):
     depth_o, _, _ = (np.asarray(a) for a in denormalize(dense, spec))
     gen = (np.arange(truth.shape[0]) % RATIO != 0)[:, None] & valid_t
     mae = float(np.abs(depth_o - depth_t)[gen].mean())
-    images = {"input, 16 beams": _sparse_on_dense_grid(truth, RATIO), f"ours, 64 beams ({steps} steps)": dense,
+    images = {"input, 16 beams": _sparse_on_dense_grid(truth, RATIO), f"ours, 64 beams ({steps} step{'s' if steps != 1 else ''})": dense,
               "truth, 64 beams": truth}  # fmt: skip
     points = {name: image_to_points(img, spec) for name, img in images.items()}
     fig = viz._mpl().Figure(figsize=(15.0, 10.0), layout="constrained")

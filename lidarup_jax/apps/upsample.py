@@ -155,7 +155,7 @@ def _run_batches(plans, params, geom: Geometry, args, failed: int = 0) -> int:
         bar.close()
     total = time.perf_counter() - t_start
     if not args.quiet:
-        how = "one network pass" if is_regression_model(params) else f"{args.steps} steps"
+        how = "one network pass" if is_regression_model(params) else f"{args.steps} step" + ("s" if args.steps != 1 else "")
         print(f"{common.PROG}: {tally.written} of {tally.written + failed} file(s) written to {args.output} "
               f"({tally.points_out:,} points), {total:.1f} s; sampling {tally.t_sampling:.1f} s ({how}, "
               f"batch {batch} x {k} sample(s), the first batch includes compilation)")
