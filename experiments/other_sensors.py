@@ -6,7 +6,7 @@ reads the real scans of other sensors from ``--shared`` (the folder the user nam
 copied into the project), upsamples each one exactly as ``lidarup upsample --sensor S`` does (sparse
 mode: `lidarup_jax.cloud.plan_geometry` / `prepare_model` / `scan_keys` / `upsample_clouds`, the
 calls of `lidarup_jax.apps.upsample`, file i of a run keyed ``scan_keys(key(seed), [i])``), with
-both packaged models (``--model diffusion``, 8 steps, and ``--model regression``), and writes
+both packaged models (``--model diffusion`` at its own step count, and ``--model regression``), and writes
 ``OUT.md`` (default ``docs/other_sensors.md``: tables, one paragraph per sensor, figure links) and
 one PNG per sensor into ``OUT/``. Every number in the markdown comes from this command.
 
@@ -398,7 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shared", default="../shared/data/lidar", help="folder of the real scans (default ../shared/data/lidar)")
     p.add_argument("--out", default="docs/other_sensors", help="figure folder; the markdown is OUT.md (default docs/other_sensors)")
     p.add_argument("--cases", nargs="+", default=None, choices=[c.name for c in CASES], help="only these sensors")
-    p.add_argument("--steps", type=int, default=STEPS, help=f"diffusion steps (default {STEPS}, the command's default)")
+    p.add_argument("--steps", type=int, default=None, help="diffusion steps (default: the diffusion model's own, "
+                   "its config's sample_steps, as `lidarup upsample` uses)")  # fmt: skip
     p.add_argument("--no-figures", action="store_true", help="tables only")
     p.add_argument("--no-cli-check", action="store_true",
                    help="skip re-running the first file through the lidarup command itself")
@@ -419,6 +420,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     with common.quiet_absl():
         for name in MODELS:
             models[name] = load_model(name)[0]
+    if args.steps is None:
+        args.steps = int(models["diffusion"].config.sample_steps)
     results = []
     for case in CASES:
         if args.cases and case.name not in args.cases:

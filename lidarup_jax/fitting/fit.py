@@ -210,9 +210,10 @@ def _sample_panel(params: ModelParams, image: np.ndarray, steps: int, seed: int)
     return viz.range_image_panel(panels, params.config.image)
 
 
-def _shipped_score(params: ModelParams, held_out, settings: EvalSettings, steps: int, log) -> Optional[dict]:
-    """The shipped default model's masked score on the same scans (None when it is missing or
-    made for another image geometry)."""
+def _shipped_score(params: ModelParams, held_out, settings: EvalSettings, log) -> Optional[dict]:
+    """The shipped default model's masked score on the same scans, at its own step count and,
+    with a validity channel, read without drops as the masked protocol wants (None when it is
+    missing or made for another image geometry)."""
     try:
         shipped = restore_params(default_checkpoint_path())
     except (FileNotFoundError, ValueError) as exc:
@@ -220,8 +221,10 @@ def _shipped_score(params: ModelParams, held_out, settings: EvalSettings, steps:
         return None
     if shipped.config.image != params.config.image:
         return None
-    out = evaluate(held_out, dataclasses.replace(settings, methods=("ours",)), params=shipped, progress=False, log=log)
-    return out.results["methods"][f"ours@{steps}"]["masked"]
+    n, keep = int(shipped.config.sample_steps), shipped.config.model.validity_channel
+    settings = dataclasses.replace(settings, methods=("ours",), steps=(n,), keep_reading=keep)
+    out = evaluate(held_out, settings, params=shipped, progress=False, log=log)
+    return out.results["methods"][f"ours@{n}" + ("/keep" if keep else "")]["masked"]
 
 
 def _final_score(params: ModelParams, held_out, scans: int, steps: int, seed: int, log) -> dict:
@@ -239,7 +242,7 @@ def _final_score(params: ModelParams, held_out, scans: int, steps: int, seed: in
     seconds = time.perf_counter() - t0
     methods = out.results["methods"]
     ours, bil, fill = methods[f"ours@{steps}"]["masked"], methods["bilinear"]["masked"], methods["fill"]["masked"]
-    shipped = _shipped_score(params, held_out, settings, steps, log)
+    shipped = _shipped_score(params, held_out, settings, log)
     n = out.results["meta"]["num_scans"]
     mae = ours["depth_mae_m"]
 
