@@ -123,8 +123,9 @@ def _steps(models) -> dict:
     return {**steps, "diffusion/dense": steps["diffusion"]}
 
 
-def make_predict(models: dict, spec):
-    """``predict(gt, mask, r0, scan_indices)`` for `score_offsets`: every entry's (B, H, W, 2)."""
+def make_predict(models: dict, spec, ratio: int = RATIO):
+    """``predict(gt, mask, r0, scan_indices)`` for `score_offsets`: every entry's (B, H, W, 2) at
+    row factor ``ratio``."""
     from lidarup_jax import regression
     from lidarup_jax.diffusion import sampling
     from lidarup_jax.diffusion.prior import column_fill
@@ -136,8 +137,8 @@ def make_predict(models: dict, spec):
 
     def predict(gt, mask, r0, scan_indices):
         keys = scan_keys(0, "ours", list(scan_indices))[:, 0]  # as experiments.evaluate draws "ours"
-        settings = regression.RegressionSettings(ratio=RATIO)
-        dense = regression.RegressionSettings(ratio=RATIO, drop_threshold=0.0)
+        settings = regression.RegressionSettings(ratio=ratio)
+        dense = regression.RegressionSettings(ratio=ratio, drop_threshold=0.0)
         return {
             "diffusion": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys),
             "diffusion/dense": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys,
@@ -146,7 +147,7 @@ def make_predict(models: dict, spec):
             "regression/dense": regression.predict_dense(models["regression"], gt, mask, dense),
             "student": sampling.inpaint(models["student"], gt, mask, steps=steps["student"], key=keys),
             "fill": column_fill(gt, mask, spec),
-            "bilinear": offset_interpolation(jnp.asarray(gt), RATIO, r0, "bilinear", spec),
+            "bilinear": offset_interpolation(jnp.asarray(gt), ratio, r0, "bilinear", spec),
         }
 
     return predict

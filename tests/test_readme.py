@@ -9,7 +9,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 # the pages whose links are checked: README and the docs pages written for it
 PAGES = ["README.md"] + [f"docs/{n}.md" for n in ("models", "training", "data", "evaluation", "fidelity", "robotics", "speed",
-                                                  "campaign", "noise_levels")]
+                                                  "campaign", "noise_levels", "ratios")]
 LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 
 

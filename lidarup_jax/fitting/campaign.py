@@ -32,6 +32,7 @@ import dataclasses
 import functools
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -390,10 +391,23 @@ class _Run:
         best = _best(read_curve(self.plan), self.plan)
         _append_jsonl(self.wd / "curve.jsonl", row)
         if best is None or best_score(row, self.plan) < best_score(best, self.plan):
-            save_checkpoint(self.wd / "best", params, step=step, extra={"campaign": self.plan.name, "scores": scores})
-            _write_text(self.wd / "best" / "scores.json", json.dumps({"step": step, "entry": best_entry(row, self.plan), **scores}, indent=1))
+            _replace_best(self.wd, params, step, {"step": step, "entry": best_entry(row, self.plan), **scores}, self.plan.name)
         self.log("val " + json.dumps(row))
         return row
+
+
+def _replace_best(wd: Path, params, step: int, scores: dict, name: str) -> None:
+    """``wd/best`` becomes these weights alone (one step folder) with their ``scores.json``: written
+    beside it first, then swapped in, so a crash leaves the old or the new best, never neither."""
+    fresh, old = wd / "best.new", wd / "best.old"
+    for d in (fresh, old):
+        shutil.rmtree(d, ignore_errors=True)
+    save_checkpoint(fresh, params, step=step, extra={"campaign": name, "scores": scores})
+    _write_text(fresh / "scores.json", json.dumps(scores, indent=1))
+    if (wd / "best").exists():
+        os.replace(wd / "best", old)
+    os.replace(fresh, wd / "best")
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _stop_reason(plan: CampaignPlan, run: _Run, step: int, total: int, flag: dict) -> Optional[str]:
