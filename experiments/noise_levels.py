@@ -12,6 +12,7 @@ the shipped regression model (one pass, never dropping) as horizontal lines.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -25,7 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from lidarup_jax import regression  # noqa: E402
 from lidarup_jax.data.parts import load_part  # noqa: E402
 from lidarup_jax.diffusion.prior import column_fill  # noqa: E402
-from lidarup_jax.evaluation.noise_levels import masked_depth_mae_m, x0_error_by_noise  # noqa: E402
+from lidarup_jax.evaluation.noise_levels import depth_m, masked_depth_mae_m, x0_error_by_noise  # noqa: E402
 from lidarup_jax.geometry.projection import validity_threshold  # noqa: E402
 from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params  # noqa: E402
 
@@ -60,9 +61,7 @@ def fill_anatomy(images, mask, spec) -> dict:
     below (what choosing the right surface at a depth edge could reach at most)."""
     images, mask = np.asarray(images, np.float32), np.asarray(mask) > 0.5
     thr = validity_threshold(spec)
-
-    def metres(d):
-        return np.where(d > thr, np.power(spec.max_depth + 1.0, (d + 1.0) * 0.5) - 1.0, 0.0)
+    metres = functools.partial(depth_m, spec=spec)
 
     fill = np.asarray(column_fill(images, mask.astype(np.float32), spec))
     rows = np.arange(images.shape[1])

@@ -420,8 +420,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     with common.quiet_absl():
         for name in MODELS:
             models[name] = load_model(name)[0]
-    if args.steps is None:
-        args.steps = int(models["diffusion"].config.sample_steps)
+    if args.steps is None:  # the diffusion model's own step count (STEPS without one)
+        args.steps = int(models["diffusion"].config.sample_steps) if "diffusion" in models else STEPS
     results = []
     for case in CASES:
         if args.cases and case.name not in args.cases:

@@ -45,7 +45,7 @@ import numpy as np
 import optax
 
 from lidarup_jax.diffusion.prior import column_fill
-from lidarup_jax.diffusion.training import TrainState, init_train_state, make_optimizer
+from lidarup_jax.diffusion.training import TrainState, depth_metres, init_train_state, make_optimizer
 from lidarup_jax.geometry.projection import row_is_kept, validity_threshold
 from lidarup_jax.model.config import Config, load_config
 from lidarup_jax.model.denoiser import denoise, init_params
@@ -182,11 +182,6 @@ def decode(fill, out, prior, settings: RegressionSettings = RegressionSettings()
     return image, logit
 
 
-def _metres(v, spec):
-    """Normalised depth -> metres, smooth (no validity cut): (max + 1)^((v + 1) / 2) − 1."""
-    return jnp.power(jnp.float32(spec.max_depth + 1.0), (v + 1.0) * 0.5) - 1.0
-
-
 def regression_loss(weights, coords, config: Config, images, mask, settings: RegressionSettings = RegressionSettings()):
     """Loss of one batch and its parts.
 
@@ -205,7 +200,7 @@ def regression_loss(weights, coords, config: Config, images, mask, settings: Reg
     true_valid = (images[..., 0] > validity_threshold(spec)).astype(jnp.float32)
     w = gen * true_valid
     n_valid = jnp.maximum(w.sum(), 1.0)
-    err_m = jnp.abs(_metres(pred[..., 0], spec) - _metres(images[..., 0], spec))
+    err_m = jnp.abs(depth_metres(pred[..., 0], spec) - depth_metres(images[..., 0], spec))
     if settings.depth_loss == "metric":
         depth = (err_m * w).sum() / n_valid / settings.depth_scale_m
     else:
