@@ -128,8 +128,9 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, nois
         ``noises[0]`` is the initial x_1 (used on the generated pixels) and ``noises[k + 1]``
         the noise of step k (t_k -> t_{k+1}), the order of the authors' `conditional_sample`.
       return_trajectory: also return the chain after every step (static; off by default).
-      reading: for a model with a validity channel, "drop" (no return where it says so) or
-        "keep" (every surface): `lidarup_jax.diffusion.validity.read_validity` (static).
+      reading: for a model with a validity channel, "drop" (no return where it says so),
+        "keep" (every surface): `lidarup_jax.diffusion.validity.read_validity` (static); or
+        "raw": the (B, H, W, 3) sample with its validity channel, to read both ways from one chain.
     Returns:
       (B, H, W, C) float32 sample; pixels with mask = 0 equal x_known exactly. With
       `return_trajectory`, a pair (sample, trajectory) where trajectory (steps, B, H, W, C) is x
@@ -176,7 +177,7 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, nois
     x, trajectory = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jnp.arange(1, steps + 1) if noises is None else noises[1:]))
     # known pixels: x_known exactly (no prior, no clamp: the last blend already put them there)
     x = jnp.where(generate, compose(x, prior, clamp=cfg.clamp_output), x_known)
-    if params.config.model.validity_channel:
+    if params.config.model.validity_channel and reading != "raw":
         x = jnp.where(generate, read_validity(x, reading), x_image)
     return (x, trajectory) if return_trajectory else x
 

@@ -113,3 +113,18 @@ def test_evaluation_scores_both_readings_of_a_validity_model():
     res = evaluate(src, settings, params=params, progress=False).results["methods"]
     drop, keep = res["ours@2"]["masked"], res["ours@2/keep"]["masked"]
     assert keep["depth_mae_m"] < drop["depth_mae_m"]  # every dropped pixel costs its whole depth
+
+
+def test_raw_reading_is_both_readings_from_one_chain():
+    cfg = _validity_config()
+    params = init_params(cfg, jax.random.key(0))
+    w = params.weights
+    params = params.replace(weights={**w, "out_conv": {**w["out_conv"], "bias": w["out_conv"]["bias"].at[2].set(-0.5)}})
+    images, mask = _scans(cfg)
+    keys = sampling.per_sample_keys(jax.random.key(1), 2)
+    raw = sampling.sample_inpaint(params, images, mask, keys, steps=2, reading="raw")
+    assert raw.shape[-1] == 3
+    gen = mask[..., None] > 0.5
+    for reading in ("drop", "keep"):
+        direct = sampling.sample_inpaint(params, images, mask, keys, steps=2, reading=reading)
+        np.testing.assert_array_equal(np.asarray(jnp.where(gen, read_validity(raw, reading), images)), np.asarray(direct))
