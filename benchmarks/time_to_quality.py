@@ -1,17 +1,21 @@
 """Time to quality: seconds per scan of the teacher at 1/2/4/8 steps and the distilled students,
 next to their validation depth error, and which of them reach the teacher's 8-step error.
 
-    python -m benchmarks.time_to_quality                                   # packaged teacher + student
+    python -m benchmarks.time_to_quality --data-dir data/real              # the packaged teacher, val MAE computed here
     python -m benchmarks.time_to_quality --workdir runs/issue16/pd         # a distillation run's students
-    python -m benchmarks.time_to_quality --data-dir data/real              # compute the val MAE here
+    python -m benchmarks.time_to_quality --student runs/issue16/student1   # one exported student
+
+No student is packaged (the 1-step student was retired in issue 29: the packaged diffusion model's
+own best step count on validation is 1, so distilling it has nothing to shorten); without
+``--workdir`` or ``--student`` only the teacher is timed, at ``--teacher-steps``.
 
 Timing: batch 1 at the model's full resolution, the jitted sampler (`sampling.sample_inpaint`,
 what ``upsample`` calls), the median of ``--repeats`` calls, the first call's compile time printed
 separately. The errors are the VAL part's depth MAE under both protocols (r0 = 0, ratio 4, seed 0):
-read from ``WORKDIR/validate_val.json`` (`experiments.distill --validate`), else from the
-packaged student's metadata (its export copied that json's numbers), or computed on
-``--data-dir``'s val scans. A row "reaches" the reference when both its masked and seed depth MAE
-are at most the teacher's 8-step values. If ``torch`` imports, the PyTorch twin of the same network
+read from ``WORKDIR/validate_val.json`` (`experiments.distill --validate`) or ``--results``, else
+from the ``--student``'s metadata (an export copies that json's numbers), or computed on
+``--data-dir``'s val scans (with none of these the errors are left blank). A row "reaches" the
+reference when both its masked and seed depth MAE are at most the teacher's 8-step values. If ``torch`` imports, the PyTorch twin of the same network
 (`benchmarks.torch_twin`) runs the same 8-step DDIM loop (residual over the same prior) in float32
 channels-last and under CPU bfloat16 autocast, in the same run, and the ratios are printed.
 """
@@ -31,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Row", "reaches", "time_to_quality", "format_table", "main"]
+__all__ = ["Row", "reaches", "time_to_quality", "format_table", "select_models", "main"]
 
 REFERENCE = "teacher@8"
 
@@ -82,6 +86,8 @@ def format_table(rows: list[Row], reference: str = REFERENCE) -> str:
     out.append("")
     out.append(f"seconds per scan to reach the teacher's 8-step error (masked {ref['masked_m']:.3f} m, seed {ref['seed_m']:.3f} m):")
     for family in ("teacher", "student"):
+        if not any(r["name"].startswith(family) for r in rows):
+            continue  # no students timed (no --workdir / --student): no student line
         r = summary[family]
         out.append(f"  {family}: " + (f"{r['seconds']:.3f} s ({r['name']})" if r else "not reached"))
     if summary["speedup"]:
@@ -195,7 +201,7 @@ def _parser():
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default: the packaged diffusion model)")
     p.add_argument("--teacher-steps", type=int, nargs="+", default=[1, 2, 4, 8])
     p.add_argument("--workdir", default=None, help="an experiments.distill run: its students and validate_val.json")
-    p.add_argument("--student", default=None, help="one student checkpoint (default: the packaged student, without --workdir)")
+    p.add_argument("--student", default=None, help="one student checkpoint (an experiments.distill --export bundle)")
     p.add_argument("--student-steps", type=int, nargs="+", default=[1, 2],
                    help="with --workdir: the stages student<N> timed at N steps")  # fmt: skip
     p.add_argument("--results", default=None, help="validate json with the val errors (default WORKDIR/validate_val.json)")
@@ -206,15 +212,13 @@ def _parser():
     return p
 
 
-def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
-    import jax
+def select_models(args, teacher) -> tuple[dict, dict]:
+    """({name: (params, steps)}, {name: {"masked_m", "seed_m"}}) for the parsed ``args``: the
+    ``teacher`` at ``--teacher-steps``, plus a ``--workdir``'s stages or one ``--student``."""
+    from lidarup_jax.model.checkpoint import list_steps, read_meta, restore_params
 
-    from lidarup_jax.model.checkpoint import default_checkpoint_path, list_steps, read_meta, restore_params
-
-    teacher = restore_params(args.teacher or default_checkpoint_path())
     models = {f"teacher@{s}": (teacher, s) for s in args.teacher_steps}
-    errors = {}
+    errors = _errors_from_json(Path(args.results)) if args.results else {}
     if args.workdir:
         for n in args.student_steps:
             path = Path(args.workdir) / f"student{n}" / "checkpoints"
@@ -223,12 +227,23 @@ def main(argv=None) -> int:
         results = Path(args.results or Path(args.workdir) / "validate_val.json")
         if results.exists():
             errors = _errors_from_json(results)
-    else:
-        path = Path(args.student) if args.student else default_checkpoint_path(model="student")
-        student = restore_params(path)
+    elif args.student:
+        student = restore_params(Path(args.student))
         n = student.config.sample_steps
         models[f"student{n}@{n}"] = (student, n)
-        errors = _errors_from_json(Path(args.results)) if args.results else _errors_from_meta(read_meta(path))
+        if not args.results:
+            errors = _errors_from_meta(read_meta(Path(args.student)))
+    return models, errors
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    import jax
+
+    from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params
+
+    teacher = restore_params(args.teacher or default_checkpoint_path())
+    models, errors = select_models(args, teacher)
     if args.data_dir:
         from experiments.distill import score_models
         from lidarup_jax.data.parts import load_part

@@ -5,10 +5,9 @@
 
 Entries (each as ``lidarup upsample`` runs it):
 
-* ``diffusion`` — the shipped diffusion model (``default_checkpoint_path()``), 8 steps;
+* ``diffusion`` — the shipped diffusion model (``default_checkpoint_path()``), at its own step count;
 * ``regression`` — ``--model regression``: the one-pass regression model, "no return" where its
   validity probability is under 0.5 (`lidarup_jax.regression.predict`);
-* ``student`` — ``--model student``: the distilled student at its own step count;
 * ``fill`` — validity-aware linear interpolation (`lidarup_jax.diffusion.prior.column_fill`);
 * ``bilinear`` — plain bilinear interpolation of the normalised image (the paper's baseline).
 
@@ -16,8 +15,8 @@ Accuracy: the ``test`` part of the scene split (``lidarup_jax/data/kitti_split.t
 drives none of the models trained or were tuned on), thinned 4x at row offset 0, scored by
 `lidarup_jax.evaluation.offsets.score_offsets` under both protocols (``masked``: generated
 pixels whose truth has a return; ``seed``: every pixel) with point metrics. The diffusion model
-and the student sample with the keys ``experiments.evaluate`` gives method ``ours`` (seed 0),
-so every figure is deterministic. Time: the library call on one 64 x 1024 scan, median of
+samples with the keys ``experiments.evaluate`` gives method ``ours`` (seed 0), so every figure
+is deterministic. Time: the library call on one 64 x 1024 scan, median of
 ``--repeats`` runs after a compiling call, on this machine's CPU (named from ``lscpu``).
 
 The README's table sits between the markers ``<!-- model-table:start -->`` and
@@ -46,7 +45,7 @@ END_MARKER = "<!-- model-table:end -->"
 COMMAND = "python -m experiments.model_table --data-dir data/real"
 GATHER = "python -m experiments.gather_real --from ../shared/data/lidar --to data/real"
 RATIO = 4
-ENTRIES = ("diffusion", "diffusion/dense", "regression", "regression/dense", "student", "fill", "bilinear")
+ENTRIES = ("diffusion", "diffusion/dense", "regression", "regression/dense", "fill", "bilinear")
 
 
 def labels(steps: dict) -> dict:
@@ -56,7 +55,7 @@ def labels(steps: dict) -> dict:
 
     return {"diffusion": f"diffusion (default), {n('diffusion')}", "diffusion/dense": f"diffusion `--dense`, {n('diffusion')}",
             "regression": "`--model regression` (one pass)", "regression/dense": "`--model regression --dense`",
-            "student": f"`--model student` ({n('student')})", "fill": "`fill` (validity-aware linear)", "bilinear": "bilinear"}  # fmt: skip
+            "fill": "`fill` (validity-aware linear)", "bilinear": "bilinear"}  # fmt: skip
 
 # (protocol, metric, column title, format) of docs/models.md; README shows the first three
 FULL_COLUMNS = (
@@ -113,14 +112,13 @@ def load_models(args) -> dict:
     def load(path, model):
         return restore_params(Path(path) if path else default_checkpoint_path(model=model))
 
-    return {"diffusion": load(args.checkpoint, "diffusion"), "regression": load(args.regress_checkpoint, "regression"),
-            "student": load(args.student_checkpoint, "student")}  # fmt: skip
+    return {"diffusion": load(args.checkpoint, "diffusion"), "regression": load(args.regress_checkpoint, "regression")}
 
 
 def _steps(models) -> dict:
     """Each sampled model's own step count (its config's ``sample_steps``, as `lidarup upsample` uses)."""
-    steps = {e: int(models[e].config.sample_steps) for e in ("diffusion", "student")}
-    return {**steps, "diffusion/dense": steps["diffusion"]}
+    n = int(models["diffusion"].config.sample_steps)
+    return {"diffusion": n, "diffusion/dense": n}
 
 
 def make_predict(models: dict, spec, ratio: int = RATIO):
@@ -145,7 +143,6 @@ def make_predict(models: dict, spec, ratio: int = RATIO):
                                                 reading="keep"),  # fmt: skip
             "regression": regression.predict_dense(models["regression"], gt, mask, settings),
             "regression/dense": regression.predict_dense(models["regression"], gt, mask, dense),
-            "student": sampling.inpaint(models["student"], gt, mask, steps=steps["student"], key=keys),
             "fill": column_fill(gt, mask, spec),
             "bilinear": offset_interpolation(jnp.asarray(gt), ratio, r0, "bilinear", spec),
         }
@@ -169,7 +166,6 @@ def time_entries(models: dict, sparse: np.ndarray, repeats: int = 5) -> dict:
     calls = {
         "diffusion": lambda: lj.upsample(models["diffusion"], sparse, steps=steps["diffusion"]),
         "regression": lambda: regression.predict(models["regression"], sparse, ratio=RATIO),
-        "student": lambda: lj.upsample(models["student"], sparse, steps=steps["student"]),
         "fill": lambda: fill(dense, mask),
         "bilinear": lambda: baselines.interpolate_rows(sparse, RATIO, "bilinear", spec=spec),
     }
@@ -228,8 +224,8 @@ def models_markdown(results: dict, times: dict, machine: str, names: list, load:
         "mean over scans. `masked`: generated pixels whose truth has a return (the paper's text); `seed`: every",
         "pixel, empty ones included (the authors' code). Point metrics (Chamfer: mean nearest-neighbour distance",
         "both ways; voxel F1 on 0.1 m voxels) on the generated rows' points (`masked`) or the whole cloud (`seed`).",
-        "The diffusion model and the student sample with seed 0 (the keys `experiments.evaluate` uses), so the",
-        "accuracy columns are deterministic.",
+        "The diffusion model samples with seed 0 (the keys `experiments.evaluate` uses), so the accuracy",
+        "columns are deterministic.",
         "",
         head,
         "|:--|" + "--:|" * (len(FULL_COLUMNS) + 1),
@@ -243,7 +239,6 @@ def models_markdown(results: dict, times: dict, machine: str, names: list, load:
         "`--model regression` is one network pass that leaves a pixel empty where it predicts no return",
         "(probability under 0.5); `--dense` keeps every generated point instead (a model with a validity output:",
         "the regression model, a diffusion model with a validity channel; the others are unchanged by it);",
-        f"`--model student` is the student distilled from the diffusion model, sampled at its own step count ({steps['student']});",
         "`fill` and bilinear are interpolations (`python -m experiments.evaluate --methods fill bilinear`).",
         "",
         "## Time per scan",
@@ -264,7 +259,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", default="data/real", help="folder of the split's scans (experiments.gather_real --to)")
     p.add_argument("--checkpoint", default=None, help="diffusion model (default: the packaged one)")
     p.add_argument("--regress-checkpoint", default=None, help="regression model (default: the packaged one)")
-    p.add_argument("--student-checkpoint", default=None, help="student model (default: the packaged one)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per model (the median is reported)")
     p.add_argument("--out", default=str(REPO / "docs/models.md"), help="the full table")
     p.add_argument("--readme", default=str(REPO / "README.md"), help="README whose marked table is rewritten ('' to skip)")

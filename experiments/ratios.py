@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     if any(r < 2 or 64 % r for r in args.ratios):
         print(f"ratios: each ratio must divide 64 and be >= 2, got {args.ratios}", file=sys.stderr)
         return 2
-    models = mt.load_models(argparse.Namespace(checkpoint=None, regress_checkpoint=None, student_checkpoint=None))
+    models = mt.load_models(argparse.Namespace(checkpoint=None, regress_checkpoint=None))
     spec = models["diffusion"].config.image
     try:
         images, files = load_part("test", args.data_dir, spec)

@@ -119,8 +119,8 @@ __all__ = [
 
 def model_steps(model: str, checkpoint=None) -> int:
     """The step count a packaged model (or ``checkpoint``) samples with by default: its config's
-    ``sample_steps`` (8 for a model trained with the paper's configs; the student's distilled
-    count; the step count a campaign chose on validation)."""
+    ``sample_steps`` (8 for a model trained with the paper's configs; the step count a campaign
+    chose on validation)."""
     path = checkpoint if checkpoint is not None else default_checkpoint_path(model=model)
     try:
         with quiet_absl():
@@ -242,6 +242,18 @@ evaluation ratio (thin). With the packaged 64-row model: --sensor hdl32e -> spar
 """
 
 
+PACKAGED_MODELS = ("diffusion", "regression")  # --model: `default_checkpoint_path(model=...)`
+_RETIRED_MODELS = {"student": "the 1-step distilled student was retired (issue 29): the packaged diffusion model "
+                   "samples in 1 step by default, its best step count on validation; use --model diffusion"}
+
+
+def _model_name(value: str) -> str:
+    """``--model``: argparse then checks ``PACKAGED_MODELS``; a retired model says why it is gone."""
+    if value in _RETIRED_MODELS:
+        raise argparse.ArgumentTypeError(f"{value!r}: {_RETIRED_MODELS[value]}")
+    return value
+
+
 def _sensor_names() -> str:
     return ", ".join(SENSOR_NAMES)
 
@@ -271,10 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "capture (each revolution becomes OUTDIR/<capture>_<index>.ply)")
     u.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
     u.add_argument("--checkpoint", metavar="CKPT", help="lidarup-jax checkpoint directory (default: the packaged model)")
-    u.add_argument("--model", choices=("diffusion", "regression", "student"), default="diffusion",
-                   help="packaged model used without --checkpoint: the conditional diffusion model (default), the "
-                   "one-pass regression model (deterministic: no --steps/--samples/--seed; lower depth error on real scans) "
-                   "or the 1-step student distilled from the diffusion model (default --steps: the step count it was distilled for)")
+    u.add_argument("--model", type=_model_name, choices=PACKAGED_MODELS, default="diffusion",
+                   help="packaged model used without --checkpoint: the conditional diffusion model (default) or the "
+                   "one-pass regression model (deterministic: no --steps/--samples/--seed; the diffusion model is more accurate, docs/models.md)")
     u.add_argument("--mode", choices=("auto", "sparse", "thin"), default="auto",
                    help="sparse: a real sensor with few beams; thin: thin a dense scan; auto (default): sparse when "
                    "the sensor has fewer beams than the model has rows, thin when as many")
@@ -282,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--ratio", type=int, help="row upsampling factor r (default: sparse mode model rows / sensor beams, "
                    "thin mode the model's evaluation ratio, 4 for the paper's configs)")
     u.add_argument("--steps", type=int, default=None, help="reverse diffusion steps (default: the model's own step "
-                   "count, its config's sample_steps: 8 for the paper's configs, the student's distilled count)")
+                   "count, its config's sample_steps: 8 for the paper's configs, 1 for the packaged diffusion model)")
     u.add_argument("--format", choices=OUTPUT_FORMATS, help="output format (default: the input's; nuScenes .pcd.bin -> KITTI .bin)")
     u.add_argument("--meta", metavar="JSON", help="Ouster capture (.pcap): the sensor's metadata json (its beam angles "
                    "define the sensor); Velodyne captures need none (the model is read from the packets)")

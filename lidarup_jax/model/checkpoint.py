@@ -160,8 +160,7 @@ def _resolve_step(path, step):
 
 
 TRAIN_SUBDIR = "checkpoints"  # where a training work directory keeps its checkpoints
-SHIPPED_MODELS = {"diffusion": ("assets", "default_model"), "regression": ("assets", "regression_model"),
-                  "student": ("assets", "student_model")}
+SHIPPED_MODELS = {"diffusion": ("assets", "default_model"), "regression": ("assets", "regression_model")}
 
 
 def locate_checkpoint(path) -> Path:
@@ -180,9 +179,7 @@ def _assets_root():
 def default_checkpoint_path(*, must_exist: bool = True, model: str = "diffusion") -> Path:
     """A model shipped with the package (an orbax checkpoint): ``model="diffusion"`` is
     ``lidarup_jax/assets/default_model`` (the conditional diffusion model), ``"regression"`` is
-    ``lidarup_jax/assets/regression_model`` (the one-pass supervised model, `lidarup_jax.regression`),
-    ``"student"`` is ``lidarup_jax/assets/student_model`` (the diffusion model distilled to few steps,
-    `lidarup_jax.diffusion.distill`; its ``config.sample_steps`` is the step count it was made for).
+    ``lidarup_jax/assets/regression_model`` (the one-pass supervised model, `lidarup_jax.regression`).
 
     Raises:
       FileNotFoundError: (with ``must_exist``) when the package was installed without it.

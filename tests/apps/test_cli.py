@@ -467,20 +467,21 @@ def test_packaged_regression_model_upsamples_a_real_scan_in_one_pass(tmp_path, c
     assert_one_line_error(err, "--samples", "deterministic")
 
 
-def test_packaged_student_runs_with_its_own_step_count(tmp_path, capsys):
-    """`--model student` without --steps samples the step count the student was distilled for
-    (its checkpoint says so) and keeps the real rows' points bit for bit."""
-    from lidarup_jax.model.checkpoint import default_checkpoint_path, read_meta
+def test_retired_student_model_says_why_and_writes_nothing(tmp_path, capsys):
+    """`--model student` (retired in issue 29) is a one-line usage error naming the reason and the
+    model to use instead; other unknown names get argparse's invalid-choice message."""
+    from lidarup_jax.model.checkpoint import SHIPPED_MODELS
 
+    assert "student" not in SHIPPED_MODELS and set(cli.PACKAGED_MODELS) == set(SHIPPED_MODELS)
     out = tmp_path / "out"
-    rc, stdout, err = run(capsys, "upsample", KITTI[0], "-o", out, "--model", "student", "--mode", "thin", "--report")
-    assert rc == 0, err
-    steps = read_meta(default_checkpoint_path(model="student"))["config"]["sample_steps"]
-    assert f"{steps} step" in stdout and "depth MAE" in stdout
-    pts_in, pts_out = read_points(KITTI[0]), read_points(out / KITTI[0].name)
-    rows_in, _, keep_in = pixel_indices(pts_in, get_sensor("hdl64e"))
-    kept = pts_in[keep_in & (rows_in % 4 == 0)]
-    np.testing.assert_array_equal(pts_out[: len(kept)], kept)
+    rc, stdout, err = run(capsys, "upsample", KITTI[0], "-o", out, "--model", "student")
+    assert rc == 2 and stdout == ""
+    assert_one_line_error(err, "--model", "'student'", "retired", "1 step", "--model diffusion")
+    assert not out.exists()
+    rc, _, err = run(capsys, "upsample", KITTI[0], "-o", out, "--model", "teacher")
+    assert rc == 2
+    assert_one_line_error(err, "invalid choice", "teacher", "diffusion", "regression")
+    assert not out.exists()
 
 
 def test_dense_keeps_the_points_a_model_would_drop(tmp_path, capsys):

@@ -1,10 +1,11 @@
-"""benchmarks.time_to_quality: the table logic (no timing here)."""
+"""benchmarks.time_to_quality: the table logic and which models it times (no timing here)."""
 
+import dataclasses
 import math
 
 import pytest
 
-from benchmarks.time_to_quality import format_table, reaches, time_to_quality
+from benchmarks.time_to_quality import _parser, format_table, reaches, select_models, time_to_quality
 
 
 def _rows():
@@ -42,3 +43,31 @@ def test_table_text():
     assert "| student2@2 | 2 | 1.100 | 3.0 | 1.150 | 2.100 | yes |" in text
     assert "teacher: 2.000 s (teacher@4)" in text and "student: 1.100 s (student2@2)" in text
     assert "1.82x" in text
+
+
+def test_table_without_students_has_no_student_line():
+    text = format_table([r for r in _rows() if r["name"].startswith("teacher")])
+    assert "teacher: 2.000 s (teacher@4)" in text and "student" not in text
+
+
+def test_without_workdir_or_student_only_the_teacher_is_timed():
+    """No student is packaged any more (retired in issue 29): the default run times the teacher alone."""
+    teacher = object()  # select_models only pairs it with step counts
+    models, errors = select_models(_parser().parse_args([]), teacher)
+    assert list(models) == ["teacher@1", "teacher@2", "teacher@4", "teacher@8"] and errors == {}
+    assert all(p is teacher for p, _ in models.values())
+
+
+def test_one_student_checkpoint_is_timed_at_its_own_steps(tmp_path):
+    import jax
+
+    from helpers import micro_config
+    from lidarup_jax.model.checkpoint import save_checkpoint
+    from lidarup_jax.model.denoiser import init_params
+
+    params = init_params(dataclasses.replace(micro_config(), sample_steps=2), jax.random.key(0))
+    val = {"student2@2": {"masked": {"depth_mae_m": 1.1}, "seed": {"depth_mae_m": 2.1}}}
+    save_checkpoint(tmp_path / "student", params, step=1, extra={"val": val})
+    models, errors = select_models(_parser().parse_args(["--student", str(tmp_path / "student"), "--teacher-steps", "8"]), None)
+    assert list(models) == ["teacher@8", "student2@2"] and models["student2@2"][1] == 2
+    assert errors == {"student2@2": {"masked_m": 1.1, "seed_m": 2.1}}

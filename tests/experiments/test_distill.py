@@ -1,5 +1,5 @@
 """experiments.distill end to end on a tiny image: one 4 -> 2 stage, exact resume, validate, export,
-restore and upsample(..., steps=2); and the packaged student."""
+restore and upsample(..., steps=2)."""
 
 import dataclasses
 import json
@@ -12,7 +12,7 @@ import pytest
 from helpers import write_synthetic_split
 from experiments import distill as run
 from lidarup_jax.diffusion.sampling import upsample
-from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params, save_checkpoint
+from lidarup_jax.model.checkpoint import restore_params, save_checkpoint
 from lidarup_jax.model.config import DiffusionConfig, ImageSpec, ModelConfig, load_config
 from lidarup_jax.model.denoiser import init_params
 
@@ -75,18 +75,3 @@ def test_distill_resume_validate_export(setup, capsys):
     assert run.main(common + ["--workdir", str(a), "--validate", "--entries", "bogus"]) == 2
     assert "teacher@S" in capsys.readouterr().err
 
-
-def test_packaged_student_keeps_known_rows():
-    student = restore_params(default_checkpoint_path(model="student"))
-    teacher = restore_params(default_checkpoint_path())
-    # the student was distilled from the previous shipped diffusion model (v-prediction, two
-    # channels); it shares the image geometry of today's default model
-    assert student.config.image == teacher.config.image and student.config.model.data_channels == 2
-    n = student.config.sample_steps
-    assert n in (1, 2)
-    spec = student.config.image
-    rows = np.random.default_rng(1).uniform(-0.9, 0.9, (1, spec.height // 4, 128, 2)).astype(np.float32)
-    sparse = np.tile(rows, (1, 1, spec.width // 128, 1))
-    dense = upsample(student, sparse, steps=n)
-    assert dense.shape == (1, spec.height, spec.width, 2)
-    np.testing.assert_array_equal(np.asarray(dense[:, ::4]), sparse)

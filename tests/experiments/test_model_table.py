@@ -46,16 +46,18 @@ def _fake_results():
 
 
 def test_tables_have_one_row_per_entry_and_name_their_command():
-    times = {"diffusion": 0.95, "diffusion/dense": 0.95, "regression": 0.15, "regression/dense": 0.15, "student": 0.15,
-             "fill": 0.003, "bilinear": 0.0014}
-    steps = {"diffusion": 8, "diffusion/dense": 8, "student": 1}
+    times = {"diffusion": 0.95, "diffusion/dense": 0.95, "regression": 0.15, "regression/dense": 0.15, "fill": 0.003,
+             "bilinear": 0.0014}
+    steps = {"diffusion": 8, "diffusion/dense": 8}
     block = mt.readme_table(_fake_results(), times, "Some CPU, 2 CPUs", 5, steps, 1.5)
     rows = [ln for ln in block.splitlines() if ln.startswith("| ") and not ln.startswith("| model")]
     assert len(rows) == len(mt.ENTRIES)
     assert mt.COMMAND in block and "Some CPU, 2 CPUs (load average 1.5)" in block
     by_entry = dict(zip(mt.ENTRIES, rows))
     assert "| 0.95 s |" in by_entry["diffusion"] and "8 steps" in by_entry["diffusion"] and "--dense" in by_entry["diffusion/dense"]
-    assert "(1 step)" in by_entry["student"] and "| 3.0 ms |" in by_entry["fill"]
+    assert "| 3.0 ms |" in by_entry["fill"] and not any("student" in r for r in rows)
+    one = mt.readme_table(_fake_results(), times, "Some CPU, 2 CPUs", 5, {"diffusion": 1, "diffusion/dense": 1}, 1.5)
+    assert "diffusion (default), 1 step |" in one
     full = mt.models_markdown(_fake_results(), times, "Some CPU, 2 CPUs", ["a.bin"], (0.1, 0.2, 0.3), 60.0, 5, steps)
     assert full.count("\n| ") == len(mt.ENTRIES) + 1 and "`a.bin`" in full and mt.COMMAND in full
 

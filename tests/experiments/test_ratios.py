@@ -8,7 +8,7 @@ def test_table_gives_each_entry_its_ratio_to_fill():
     fake = {e: {p: {"depth_mae_m": 2.0, "chamfer_mean_m": 0.5, "voxel_tulip_f1": 0.3} for p in ("masked", "seed")}
             for e in mt.ENTRIES}  # fmt: skip
     fake["fill"] = {p: {"depth_mae_m": 1.0, "chamfer_mean_m": 0.4, "voxel_tulip_f1": 0.3} for p in ("masked", "seed")}
-    names = mt.labels({"diffusion": 1, "diffusion/dense": 1, "student": 1})
+    names = mt.labels({"diffusion": 1, "diffusion/dense": 1})
     lines = ratios.table(fake, 2, names)
     assert lines[0] == "## 2× (32 → 64 rows)"
     rows = [ln for ln in lines if ln.startswith("| ") and not ln.startswith("| model")]
