@@ -11,6 +11,7 @@ took, and stops at the first that fails (naming it and its exit status), so a pa
 half-written by a later one. What is generated, and by what:
 
 * ``models``: ``docs/models.md`` and README's model table (`experiments.model_table`);
+* ``models_val``: ``docs/models_val.md``, the same table on the validation part;
 * ``ratios``: ``docs/ratios.md``, every packaged model at 2x, 4x and 8x (`experiments.ratios`);
 * ``real_scans``: ``docs/real_scans.md`` and ``docs/real_scans/`` (`experiments.report`);
 * ``readme_figure``: ``docs/figures/readme_scan.png`` (`experiments.readme_figure`);
@@ -46,6 +47,8 @@ class Generator:
 
 GENERATORS = (
     Generator("models", "experiments.model_table", ("--data-dir", "{data_dir}"), "docs/models.md, README.md's model table"),
+    Generator("models_val", "experiments.model_table", ("--data-dir", "{data_dir}", "--part", "val", "--out", "docs/models_val.md"),
+              "docs/models_val.md (the validation part, which chose the settings)"),
     Generator("ratios", "experiments.ratios", ("--data-dir", "{data_dir}"), "docs/ratios.md"),
     Generator("real_scans", "experiments.report", ("--data-dir", "{data_dir}"), "docs/real_scans.md, docs/real_scans/"),
     Generator("readme_figure", "experiments.readme_figure", (), "docs/figures/readme_scan.png"),

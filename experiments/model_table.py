@@ -6,12 +6,17 @@
 Entries (each as ``lidarup upsample`` runs it):
 
 * ``diffusion`` — the shipped diffusion model (``default_checkpoint_path()``), at its own step count;
+* ``diffusion/dense`` — ``--dense``: the same chain read without its predicted ray drop;
+* ``diffusion/dense-mean4`` — ``--dense --samples 4``: the mean of 4 such samples per pixel (where
+  most of them have a return; `lidarup_jax.diffusion.summary.summarize_samples`, rule "majority",
+  what ``lidarup upsample`` writes), the point estimate for the lowest ``masked`` error;
 * ``regression`` — ``--model regression``: the one-pass regression model, "no return" where its
   validity probability is under 0.5 (`lidarup_jax.regression.predict`);
 * ``fill`` — validity-aware linear interpolation (`lidarup_jax.diffusion.prior.column_fill`);
 * ``bilinear`` — plain bilinear interpolation of the normalised image (the paper's baseline).
 
-Accuracy: the ``test`` part of the scene split (``lidarup_jax/data/kitti_split.tsv``: whole
+Accuracy: the ``test`` part (``--part val``: the validation part, which chose the step count and
+the sample count; its table goes to ``--out`` only, never to the README) of the scene split (``lidarup_jax/data/kitti_split.tsv``: whole
 drives none of the models trained or were tuned on), thinned 4x at row offset 0, scored by
 `lidarup_jax.evaluation.offsets.score_offsets` under both protocols (``masked``: generated
 pixels whose truth has a return; ``seed``: every pixel) with point metrics. The diffusion model
@@ -45,7 +50,8 @@ END_MARKER = "<!-- model-table:end -->"
 COMMAND = "python -m experiments.model_table --data-dir data/real"
 GATHER = "python -m experiments.gather_real --from ../shared/data/lidar --to data/real"
 RATIO = 4
-ENTRIES = ("diffusion", "diffusion/dense", "regression", "regression/dense", "fill", "bilinear")
+DENSE_SAMPLES = 4  # samples of the dense point estimate (chosen on validation: docs/QUALITY.md, issue 29)
+ENTRIES = ("diffusion", "diffusion/dense", "diffusion/dense-mean4", "regression", "regression/dense", "fill", "bilinear")
 
 
 def labels(steps: dict) -> dict:
@@ -54,6 +60,7 @@ def labels(steps: dict) -> dict:
         return f"{steps[e]} step" + ("s" if steps[e] != 1 else "")
 
     return {"diffusion": f"diffusion (default), {n('diffusion')}", "diffusion/dense": f"diffusion `--dense`, {n('diffusion')}",
+            "diffusion/dense-mean4": f"diffusion `--dense --samples {DENSE_SAMPLES}`, {n('diffusion')}",
             "regression": "`--model regression` (one pass)", "regression/dense": "`--model regression --dense`",
             "fill": "`fill` (validity-aware linear)", "bilinear": "bilinear"}  # fmt: skip
 
@@ -118,7 +125,7 @@ def load_models(args) -> dict:
 def _steps(models) -> dict:
     """Each sampled model's own step count (its config's ``sample_steps``, as `lidarup upsample` uses)."""
     n = int(models["diffusion"].config.sample_steps)
-    return {"diffusion": n, "diffusion/dense": n}
+    return {"diffusion": n, "diffusion/dense": n, "diffusion/dense-mean4": n}
 
 
 def make_predict(models: dict, spec, ratio: int = RATIO):
@@ -127,20 +134,29 @@ def make_predict(models: dict, spec, ratio: int = RATIO):
     from lidarup_jax import regression
     from lidarup_jax.diffusion import sampling
     from lidarup_jax.diffusion.prior import column_fill
+    from lidarup_jax.diffusion.summary import summarize_samples
     from lidarup_jax.evaluation import scan_keys
 
     from experiments.regress import offset_interpolation
 
     steps = _steps(models)
 
+    def dense_mean(gt, mask, keys):
+        """The ``--dense --samples K`` point estimate: K chains read without drops, summarised."""
+        chains = [sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys[:, k], reading="keep")
+                  for k in range(keys.shape[1])]  # fmt: skip
+        return summarize_samples(np.stack([np.asarray(c) for c in chains]), spec, rule="majority")["mean"]
+
     def predict(gt, mask, r0, scan_indices):
-        keys = scan_keys(0, "ours", list(scan_indices))[:, 0]  # as experiments.evaluate draws "ours"
+        all_keys = scan_keys(0, "ours", list(scan_indices), DENSE_SAMPLES)  # as experiments.evaluate draws "ours"
+        keys = all_keys[:, 0]
         settings = regression.RegressionSettings(ratio=ratio)
         dense = regression.RegressionSettings(ratio=ratio, drop_threshold=0.0)
         return {
             "diffusion": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys),
             "diffusion/dense": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys,
                                                 reading="keep"),  # fmt: skip
+            "diffusion/dense-mean4": dense_mean(gt, mask, all_keys),
             "regression": regression.predict_dense(models["regression"], gt, mask, settings),
             "regression/dense": regression.predict_dense(models["regression"], gt, mask, dense),
             "fill": column_fill(gt, mask, spec),
@@ -155,6 +171,8 @@ def time_entries(models: dict, sparse: np.ndarray, repeats: int = 5) -> dict:
     import lidarup_jax as lj
     from lidarup_jax import regression
     from lidarup_jax.diffusion.prior import column_fill
+    from lidarup_jax.diffusion.sampling import upsample_samples
+    from lidarup_jax.diffusion.summary import summarize_samples
     from lidarup_jax.evaluation import baselines
 
     spec = models["diffusion"].config.image
@@ -171,6 +189,9 @@ def time_entries(models: dict, sparse: np.ndarray, repeats: int = 5) -> dict:
     }
     out = {}
     calls["diffusion/dense"] = lambda: lj.upsample(models["diffusion"], sparse, steps=steps["diffusion"], reading="keep")
+    calls["diffusion/dense-mean4"] = lambda: summarize_samples(
+        upsample_samples(models["diffusion"], sparse, steps=steps["diffusion"], num_samples=DENSE_SAMPLES, reading="keep"),
+        spec, rule="majority")["mean"]  # fmt: skip
     calls["regression/dense"] = lambda: regression.predict(models["regression"], sparse, ratio=RATIO,
                                                            settings=regression.RegressionSettings(ratio=RATIO, drop_threshold=0.0))
     for name, call in calls.items():
@@ -210,15 +231,20 @@ def readme_table(results: dict, times: dict, machine: str, n_scans: int, steps: 
 
 
 def models_markdown(results: dict, times: dict, machine: str, names: list, load: tuple, seconds: float,
-                    repeats: int, steps: dict) -> str:  # fmt: skip
+                    repeats: int, steps: dict, part: str = "test", out_name: str = "OUT.md") -> str:  # fmt: skip
     titles = labels(steps)
+    if part == "test":
+        where = ("`test` part of the scene split (`lidarup_jax/data/kitti_split.tsv`: whole KITTI drives no model was "
+                 "trained or tuned on)")
+        title, command, also = "on unseen real scans", COMMAND, "; it also rewrites the table in [README.md](../README.md)"
+    else:
+        where = f"`{part}` part of the scene split (`lidarup_jax/data/kitti_split.tsv`), the part that chose the settings"
+        title, command, also = f"on the {part} part", f"{COMMAND} --part {part} --out {out_name}", ""
     head = "| model | " + " | ".join(t for _, _, t, _ in FULL_COLUMNS) + " | time per scan |"
     lines = [
-        "# Which model to use: every packaged model on unseen real scans",
+        f"# Which model to use: every packaged model {title}",
         "",
-        f"Generated by `{COMMAND}` (do not edit by hand; it also rewrites the table in",
-        "[README.md](../README.md)). The scans are the `test` part of the scene split",
-        "(`lidarup_jax/data/kitti_split.tsv`: whole KITTI drives no model was trained or tuned on): "
+        f"Generated by `{command}` (do not edit by hand{also}). The scans are the {where}: "
         + ", ".join(f"`{n}`" for n in names) + ".",
         "Each is thinned 4× (rows 0, 4, 8, … kept) and scored by `lidarup_jax.evaluation.offsets.score_offsets`;",
         "mean over scans. `masked`: generated pixels whose truth has a return (the paper's text); `seed`: every",
@@ -236,6 +262,7 @@ def models_markdown(results: dict, times: dict, machine: str, names: list, load:
     lines += [
         "",
         f"What each entry is, as `lidarup upsample` runs it: the default is the diffusion model at its own step count ({steps['diffusion']});",
+        f"`--dense --samples {DENSE_SAMPLES}` is the mean of {DENSE_SAMPLES} such dense samples per pixel (the point estimate);",
         "`--model regression` is one network pass that leaves a pixel empty where it predicts no return",
         "(probability under 0.5); `--dense` keeps every generated point instead (a model with a validity output:",
         "the regression model, a diffusion model with a validity channel; the others are unchanged by it);",
@@ -260,7 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="diffusion model (default: the packaged one)")
     p.add_argument("--regress-checkpoint", default=None, help="regression model (default: the packaged one)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per model (the median is reported)")
-    p.add_argument("--out", default=str(REPO / "docs/models.md"), help="the full table")
+    p.add_argument("--part", default="test", choices=("test", "val"),
+                   help="the split part scored: test (docs/models.md, README) or val (what chose the settings; --out only)")
+    p.add_argument("--out", default=None, help="the full table (default: docs/models.md for --part test)")
     p.add_argument("--readme", default=str(REPO / "README.md"), help="README whose marked table is rewritten ('' to skip)")
     return p
 
@@ -272,7 +301,11 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     t0, load = time.perf_counter(), os.getloadavg()
-    readme = Path(args.readme) if args.readme else None
+    if args.part != "test" and args.out is None:
+        print(f"error: --part {args.part} needs --out (docs/models.md holds the test part)", file=sys.stderr)
+        return 2
+    args.out = args.out or str(REPO / "docs/models.md")
+    readme = Path(args.readme) if args.readme and args.part == "test" else None
     if readme is not None:  # fail before the slow part when the markers are missing
         rewrite_between_markers(readme.read_text(), "")
     models = load_models(args)
@@ -282,11 +315,11 @@ def main(argv=None) -> int:
             print(f"error: the {name} model's image geometry differs from the diffusion model's", file=sys.stderr)
             return 2
     try:
-        images, names = load_part("test", args.data_dir, spec)
+        images, names = load_part(args.part, args.data_dir, spec)
     except SplitError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"scoring {len(names)} test scans: {', '.join(names)}", file=sys.stderr)
+    print(f"scoring {len(names)} {args.part} scans: {', '.join(names)}", file=sys.stderr)
     results = score_offsets(make_predict(models, spec), ENTRIES, images, spec, ratio=RATIO, offsets=(0,))
     print("timing one scan per model ...", file=sys.stderr)
     times = time_entries(models, images[0][::RATIO], repeats=args.repeats)
@@ -294,11 +327,14 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     steps = _steps(models)
-    out.write_text(models_markdown(results, times, machine, names, load, seconds, args.repeats, steps))
-    block = readme_table(results, times, machine, len(names), steps, load[0])
-    if readme is not None:
-        readme.write_text(rewrite_between_markers(readme.read_text(), block))
-    print(block)
+    out.write_text(models_markdown(results, times, machine, names, load, seconds, args.repeats, steps, args.part, args.out))
+    if args.part == "test":
+        block = readme_table(results, times, machine, len(names), steps, load[0])
+        if readme is not None:
+            readme.write_text(rewrite_between_markers(readme.read_text(), block))
+        print(block)
+    else:
+        print("\n".join(ln for ln in out.read_text().splitlines() if ln.startswith("|")))
     print(f"wrote {out}" + (f" and the table in {readme}" if readme else "") + f" ({seconds:.0f} s)")
     return 0
 
