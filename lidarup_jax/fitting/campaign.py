@@ -59,7 +59,7 @@ from lidarup_jax.evaluation.keys import scan_keys
 from lidarup_jax.evaluation.offsets import score_offsets
 from lidarup_jax.fitting.fit import sigterm_flag
 from lidarup_jax.io.fileio import atomic_write
-from lidarup_jax.model.checkpoint import TrainCheckpointer, restore_params, save_checkpoint
+from lidarup_jax.model.checkpoint import TrainCheckpointer, list_steps, restore_params, save_checkpoint
 from lidarup_jax.model.config import Config, config_from_dict, config_to_dict, load_config
 from lidarup_jax.regression import RegressionSettings, draw_batch
 
@@ -94,6 +94,9 @@ class CampaignPlan:
         validations and at the end).
       stop_at_step, max_cpu_hours: end this process there (a trial's budget); None: no limit.
       seed: PRNG seed of the initial weights and of every draw.
+      init_from: a model checkpoint (e.g. another campaign's ``best``; relative to the repository)
+        whose weights start this campaign (weights and EMA; fresh optimiser moments and step 0), for
+        a second phase with another schedule; its network and diffusion settings must be the plan's.
     """
 
     name: str
@@ -113,6 +116,7 @@ class CampaignPlan:
     stop_at_step: Optional[int] = None
     max_cpu_hours: Optional[float] = None
     seed: int = 0
+    init_from: Optional[str] = None
 
     def __post_init__(self):
         object.__setattr__(self, "eval_steps", tuple(int(s) for s in self.eval_steps))
@@ -365,6 +369,7 @@ class _Run:
         state = init_train_state(self.config, jax.random.key(self.plan.seed))
         restored = ckpt.restore_latest(state, log=self.log)
         if restored is None:
+            state = self._initial_weights(state)
             self._record_start()
             return state
         state, data_state, step = restored
@@ -377,9 +382,25 @@ class _Run:
         self.log(f"resumed at step {step} ({self.cpu_before / 3600:.2f} CPU hours so far)")
         return state
 
+    def _initial_weights(self, state: TrainState) -> TrainState:
+        """A new campaign's weights: random, or ``init_from``'s (checked against the plan's network)."""
+        if self.plan.init_from is None:
+            return state
+        path = _repo_path(self.plan, self.plan.init_from)
+        start = restore_params(path)
+        for part in ("image", "model", "diffusion"):
+            if getattr(start.config, part) != getattr(self.config, part):
+                raise CampaignError(f"plan {self.plan.name}: init_from {path} has other {part} settings than the plan's")
+        self.log(f"campaign {self.plan.name}: starting from the weights of {path}")
+        self.init_note = {"init_from": self.plan.init_from, "init_step": max(list_steps(path))}
+        def copy():  # two buffers: the train step donates both trees
+            return jax.tree.map(lambda x: jnp.array(x, copy=True), start.weights)
+
+        return state.replace(weights=copy(), ema_weights=copy())
+
     def _record_start(self) -> None:
         """A new campaign: fill's scores open the curve (step 0), so every row has its bar."""
-        row = {"step": 0, "cpu_hours": 0.0, "wall_hours": 0.0,
+        row = {"step": 0, "cpu_hours": 0.0, "wall_hours": 0.0, **getattr(self, "init_note", {}),
                "scores": {"fill": fill_scores(self.val_images, self.config.image, self.plan.ratio)}}  # fmt: skip
         _append_jsonl(self.wd / "curve.jsonl", row)
 

@@ -160,3 +160,34 @@ def test_unknown_plan_file_is_a_one_line_error(tmp_path):
     run = subprocess.run([sys.executable, "-m", "experiments.campaign", "status", "--plan", str(tmp_path / "none.json")],
                          cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert run.returncode == 2 and run.stderr.startswith("campaign:") and len(run.stderr.strip().splitlines()) == 1
+
+
+def test_a_second_phase_starts_from_another_campaigns_weights(tmp_path):
+    """``init_from``: a new campaign (another schedule) starts from a finished one's best weights,
+    with fresh optimiser moments; a checkpoint of another network is refused before training."""
+    first = campaign.load_plan(_plan(tmp_path, name="c1", stop_at_step=4))
+    campaign.run_campaign(first, log=lambda m: None)
+    start = restore_params(tmp_path / "campaigns" / "c1" / "best")
+    second = campaign.load_plan(_plan(tmp_path, name="c2", stop_at_step=2, init_from="campaigns/c1/best",
+                                      train={"objective": "l1_x0", "ignore_ray_drop": True, "batch_size": 2,
+                                             "total_steps": 20, "learning_rate": 1e-4, "warmup_steps": 1,
+                                             "ema_start": 1, "log_every": 1}))  # fmt: skip
+    from lidarup_jax.model.checkpoint import TrainCheckpointer
+
+    logs = []
+    campaign.work_dir(second).mkdir()
+    run = campaign._Run(second, logs.append)
+    with TrainCheckpointer(tmp_path / "fresh", keep=1) as ckpt:
+        state = run.restore(ckpt)
+    assert int(state.step) == 0 and any("starting from the weights of" in m for m in logs)
+    for x, y, z in zip(_leaves(state.weights), _leaves(state.ema_weights), _leaves(start.weights)):
+        np.testing.assert_array_equal(x, z)
+        np.testing.assert_array_equal(y, z)
+    assert all(not np.any(m) for m in _leaves(state.opt_state) if m.dtype.kind == "f")  # fresh AdamW moments
+    assert campaign.run_campaign(second, log=lambda m: None)["step"] == 2  # and it trains from there
+    assert campaign.read_curve(second)[0]["init_from"] == "campaigns/c1/best"
+    assert campaign.read_curve(second)[0]["init_step"] == int(json.loads((tmp_path / "campaigns/c1/best/scores.json").read_text())["step"])
+    # the first phase's network with another width cannot start the second
+    other = campaign.load_plan(_plan(tmp_path, name="c3", init_from="campaigns/c1/best", model={"base_channels": 16}))
+    with pytest.raises(campaign.CampaignError, match="other model settings"):
+        campaign.run_campaign(other, log=lambda m: None)
