@@ -330,6 +330,9 @@ def export_best(plan: CampaignPlan, dest) -> Path:
     extra = {"campaign": plan.name, "step": scores["step"], "chosen_on_validation": entry,
              "validation": {k: v for k, v in scores.items() if k.startswith("ours")},
              "training_files": [{"path": e.file, "sha256": e.sha256, "scene": e.scene} for e in train]}  # fmt: skip
+    first = next(iter(read_curve(plan)), {})
+    if plan.init_from is not None:  # a second phase: whose weights it started from
+        extra["init_from"] = {"checkpoint": plan.init_from, "step": first.get("init_step")}
     return save_checkpoint(dest, params, step=int(scores["step"]), extra=extra)
 
 

@@ -186,6 +186,10 @@ def test_a_second_phase_starts_from_another_campaigns_weights(tmp_path):
     assert all(not np.any(m) for m in _leaves(state.opt_state) if m.dtype.kind == "f")  # fresh AdamW moments
     assert campaign.run_campaign(second, log=lambda m: None)["step"] == 2  # and it trains from there
     assert campaign.read_curve(second)[0]["init_from"] == "campaigns/c1/best"
+    shipped = campaign.export_best(second, tmp_path / "ship2")
+    from lidarup_jax.model.checkpoint import read_meta
+
+    assert read_meta(shipped)["extra"]["init_from"]["checkpoint"] == "campaigns/c1/best"
     assert campaign.read_curve(second)[0]["init_step"] == int(json.loads((tmp_path / "campaigns/c1/best/scores.json").read_text())["step"])
     # the first phase's network with another width cannot start the second
     other = campaign.load_plan(_plan(tmp_path, name="c3", init_from="campaigns/c1/best", model={"base_channels": 16}))
