@@ -7,7 +7,8 @@ Entries (each as ``lidarup upsample`` runs it):
 
 * ``diffusion`` — the shipped diffusion model (``default_checkpoint_path()``), at its own step count;
 * ``diffusion/dense`` — ``--dense``: the same chain read without its predicted ray drop;
-* ``diffusion/dense-mean4`` — ``--dense --samples 4``: the mean of 4 such samples per pixel (where
+* ``diffusion/dense-mean`` — ``--dense --samples K`` (``--dense-samples``, default 4, the count chosen
+  on validation): the mean of K such samples per pixel (where
   most of them have a return; `lidarup_jax.diffusion.summary.summarize_samples`, rule "majority",
   what ``lidarup upsample`` writes), the point estimate for the lowest ``masked`` error;
 * ``regression`` — ``--model regression``: the one-pass regression model, "no return" where its
@@ -51,16 +52,17 @@ COMMAND = "python -m experiments.model_table --data-dir data/real"
 GATHER = "python -m experiments.gather_real --from ../shared/data/lidar --to data/real"
 RATIO = 4
 DENSE_SAMPLES = 4  # samples of the dense point estimate (chosen on validation: docs/QUALITY.md, issue 29)
-ENTRIES = ("diffusion", "diffusion/dense", "diffusion/dense-mean4", "regression", "regression/dense", "fill", "bilinear")
+ENTRIES = ("diffusion", "diffusion/dense", "diffusion/dense-mean", "regression", "regression/dense", "fill", "bilinear")
 
 
-def labels(steps: dict) -> dict:
-    """Row titles; ``steps``: the sampled entries' step counts (`_steps`)."""
+def labels(steps: dict, dense_samples: int = DENSE_SAMPLES) -> dict:
+    """Row titles; ``steps``: the sampled entries' step counts (`_steps`); ``dense_samples``: K of
+    the dense point estimate."""
     def n(e):
         return f"{steps[e]} step" + ("s" if steps[e] != 1 else "")
 
     return {"diffusion": f"diffusion (default), {n('diffusion')}", "diffusion/dense": f"diffusion `--dense`, {n('diffusion')}",
-            "diffusion/dense-mean4": f"diffusion `--dense --samples {DENSE_SAMPLES}`, {n('diffusion')}",
+            "diffusion/dense-mean": f"diffusion `--dense --samples {dense_samples}`, {n('diffusion')}",
             "regression": "`--model regression` (one pass)", "regression/dense": "`--model regression --dense`",
             "fill": "`fill` (validity-aware linear)", "bilinear": "bilinear"}  # fmt: skip
 
@@ -125,12 +127,12 @@ def load_models(args) -> dict:
 def _steps(models) -> dict:
     """Each sampled model's own step count (its config's ``sample_steps``, as `lidarup upsample` uses)."""
     n = int(models["diffusion"].config.sample_steps)
-    return {"diffusion": n, "diffusion/dense": n, "diffusion/dense-mean4": n}
+    return {"diffusion": n, "diffusion/dense": n, "diffusion/dense-mean": n}
 
 
-def make_predict(models: dict, spec, ratio: int = RATIO):
+def make_predict(models: dict, spec, ratio: int = RATIO, dense_samples: int = DENSE_SAMPLES):
     """``predict(gt, mask, r0, scan_indices)`` for `score_offsets`: every entry's (B, H, W, 2) at
-    row factor ``ratio``."""
+    row factor ``ratio`` (the dense point estimate over ``dense_samples`` samples)."""
     from lidarup_jax import regression
     from lidarup_jax.diffusion import sampling
     from lidarup_jax.diffusion.prior import column_fill
@@ -148,7 +150,7 @@ def make_predict(models: dict, spec, ratio: int = RATIO):
         return summarize_samples(np.stack([np.asarray(c) for c in chains]), spec, rule="majority")["mean"]
 
     def predict(gt, mask, r0, scan_indices):
-        all_keys = scan_keys(0, "ours", list(scan_indices), DENSE_SAMPLES)  # as experiments.evaluate draws "ours"
+        all_keys = scan_keys(0, "ours", list(scan_indices), dense_samples)  # as experiments.evaluate draws "ours"
         keys = all_keys[:, 0]
         settings = regression.RegressionSettings(ratio=ratio)
         dense = regression.RegressionSettings(ratio=ratio, drop_threshold=0.0)
@@ -156,7 +158,7 @@ def make_predict(models: dict, spec, ratio: int = RATIO):
             "diffusion": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys),
             "diffusion/dense": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys,
                                                 reading="keep"),  # fmt: skip
-            "diffusion/dense-mean4": dense_mean(gt, mask, all_keys),
+            "diffusion/dense-mean": dense_mean(gt, mask, all_keys),
             "regression": regression.predict_dense(models["regression"], gt, mask, settings),
             "regression/dense": regression.predict_dense(models["regression"], gt, mask, dense),
             "fill": column_fill(gt, mask, spec),
@@ -166,7 +168,7 @@ def make_predict(models: dict, spec, ratio: int = RATIO):
     return predict
 
 
-def time_entries(models: dict, sparse: np.ndarray, repeats: int = 5) -> dict:
+def time_entries(models: dict, sparse: np.ndarray, repeats: int = 5, dense_samples: int = DENSE_SAMPLES) -> dict:
     """{entry: median seconds} of the library call on one (H/r, W, 2) sparse scan, after a compile."""
     import lidarup_jax as lj
     from lidarup_jax import regression
@@ -189,8 +191,8 @@ def time_entries(models: dict, sparse: np.ndarray, repeats: int = 5) -> dict:
     }
     out = {}
     calls["diffusion/dense"] = lambda: lj.upsample(models["diffusion"], sparse, steps=steps["diffusion"], reading="keep")
-    calls["diffusion/dense-mean4"] = lambda: summarize_samples(
-        upsample_samples(models["diffusion"], sparse, steps=steps["diffusion"], num_samples=DENSE_SAMPLES, reading="keep"),
+    calls["diffusion/dense-mean"] = lambda: summarize_samples(
+        upsample_samples(models["diffusion"], sparse, steps=steps["diffusion"], num_samples=dense_samples, reading="keep"),
         spec, rule="majority")["mean"]  # fmt: skip
     calls["regression/dense"] = lambda: regression.predict(models["regression"], sparse, ratio=RATIO,
                                                            settings=regression.RegressionSettings(ratio=RATIO, drop_threshold=0.0))
@@ -214,9 +216,10 @@ def _seconds(s: float) -> str:
     return f"{s:.2f} s" if s >= 0.1 else f"{s * 1000:.1f} ms"
 
 
-def readme_table(results: dict, times: dict, machine: str, n_scans: int, steps: dict, load: float) -> str:
+def readme_table(results: dict, times: dict, machine: str, n_scans: int, steps: dict, load: float,
+                 dense_samples: int = DENSE_SAMPLES) -> str:  # fmt: skip
     """The README's block: the small table and the command under it."""
-    names = labels(steps)
+    names = labels(steps, dense_samples)
     lines = ["| model | masked depth MAE [m] | seed depth MAE [m] | Chamfer [m] | time per scan |",
              "|:--|--:|--:|--:|--:|"]  # fmt: skip
     for e in ENTRIES:
@@ -231,15 +234,17 @@ def readme_table(results: dict, times: dict, machine: str, n_scans: int, steps: 
 
 
 def models_markdown(results: dict, times: dict, machine: str, names: list, load: tuple, seconds: float,
-                    repeats: int, steps: dict, part: str = "test", out_name: str = "OUT.md") -> str:  # fmt: skip
-    titles = labels(steps)
+                    repeats: int, steps: dict, part: str = "test", out_name: str = "OUT.md",
+                    dense_samples: int = DENSE_SAMPLES) -> str:  # fmt: skip
+    titles = labels(steps, dense_samples)
     if part == "test":
         where = ("`test` part of the scene split (`lidarup_jax/data/kitti_split.tsv`: whole KITTI drives no model was "
                  "trained or tuned on)")
         title, command, also = "on unseen real scans", COMMAND, "; it also rewrites the table in [README.md](../README.md)"
     else:
         where = f"`{part}` part of the scene split (`lidarup_jax/data/kitti_split.tsv`), the part that chose the settings"
-        title, command, also = f"on the {part} part", f"{COMMAND} --part {part} --out {out_name}", ""
+        k = "" if dense_samples == DENSE_SAMPLES else f" --dense-samples {dense_samples}"
+        title, command, also = f"on the {part} part", f"{COMMAND} --part {part} --out {out_name}{k}", ""
     head = "| model | " + " | ".join(t for _, _, t, _ in FULL_COLUMNS) + " | time per scan |"
     lines = [
         f"# Which model to use: every packaged model {title}",
@@ -262,7 +267,7 @@ def models_markdown(results: dict, times: dict, machine: str, names: list, load:
     lines += [
         "",
         f"What each entry is, as `lidarup upsample` runs it: the default is the diffusion model at its own step count ({steps['diffusion']});",
-        f"`--dense --samples {DENSE_SAMPLES}` is the mean of {DENSE_SAMPLES} such dense samples per pixel (the point estimate);",
+        f"`--dense --samples {dense_samples}` is the mean of {dense_samples} such dense samples per pixel (the point estimate);",
         "`--model regression` is one network pass that leaves a pixel empty where it predicts no return",
         "(probability under 0.5); `--dense` keeps every generated point instead (a model with a validity output:",
         "the regression model, a diffusion model with a validity channel; the others are unchanged by it);",
@@ -290,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--part", default="test", choices=("test", "val"),
                    help="the split part scored: test (docs/models.md, README) or val (what chose the settings; --out only)")
     p.add_argument("--out", default=None, help="the full table (default: docs/models.md for --part test)")
+    p.add_argument("--dense-samples", type=int, default=DENSE_SAMPLES,
+                   help="K of the dense point estimate (--dense --samples K); only the default may write README/models.md")
     p.add_argument("--readme", default=str(REPO / "README.md"), help="README whose marked table is rewritten ('' to skip)")
     return p
 
@@ -301,11 +308,15 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     t0, load = time.perf_counter(), os.getloadavg()
-    if args.part != "test" and args.out is None:
-        print(f"error: --part {args.part} needs --out (docs/models.md holds the test part)", file=sys.stderr)
+    if args.dense_samples < 2:
+        print(f"error: --dense-samples must be >= 2, got {args.dense_samples}", file=sys.stderr)
+        return 2
+    if (args.part != "test" or args.dense_samples != DENSE_SAMPLES) and args.out is None:
+        print(f"error: --part {args.part} / --dense-samples {args.dense_samples} need --out (docs/models.md holds the "
+              f"test part with --dense-samples {DENSE_SAMPLES})", file=sys.stderr)
         return 2
     args.out = args.out or str(REPO / "docs/models.md")
-    readme = Path(args.readme) if args.readme and args.part == "test" else None
+    readme = Path(args.readme) if args.readme and args.part == "test" and args.dense_samples == DENSE_SAMPLES else None
     if readme is not None:  # fail before the slow part when the markers are missing
         rewrite_between_markers(readme.read_text(), "")
     models = load_models(args)
@@ -320,14 +331,15 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"scoring {len(names)} {args.part} scans: {', '.join(names)}", file=sys.stderr)
-    results = score_offsets(make_predict(models, spec), ENTRIES, images, spec, ratio=RATIO, offsets=(0,))
+    results = score_offsets(make_predict(models, spec, dense_samples=args.dense_samples), ENTRIES, images, spec, ratio=RATIO, offsets=(0,))
     print("timing one scan per model ...", file=sys.stderr)
-    times = time_entries(models, images[0][::RATIO], repeats=args.repeats)
+    times = time_entries(models, images[0][::RATIO], repeats=args.repeats, dense_samples=args.dense_samples)
     machine, seconds = cpu_name(), time.perf_counter() - t0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     steps = _steps(models)
-    out.write_text(models_markdown(results, times, machine, names, load, seconds, args.repeats, steps, args.part, args.out))
+    out.write_text(models_markdown(results, times, machine, names, load, seconds, args.repeats, steps, args.part, args.out,
+                                   args.dense_samples))
     if args.part == "test":
         block = readme_table(results, times, machine, len(names), steps, load[0])
         if readme is not None:

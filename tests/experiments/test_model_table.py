@@ -46,9 +46,9 @@ def _fake_results():
 
 
 def test_tables_have_one_row_per_entry_and_name_their_command():
-    times = {"diffusion": 0.95, "diffusion/dense": 0.95, "diffusion/dense-mean4": 2.5, "regression": 0.15, "regression/dense": 0.15, "fill": 0.003,
+    times = {"diffusion": 0.95, "diffusion/dense": 0.95, "diffusion/dense-mean": 2.5, "regression": 0.15, "regression/dense": 0.15, "fill": 0.003,
              "bilinear": 0.0014}
-    steps = {"diffusion": 8, "diffusion/dense": 8, "diffusion/dense-mean4": 8}
+    steps = {"diffusion": 8, "diffusion/dense": 8, "diffusion/dense-mean": 8}
     block = mt.readme_table(_fake_results(), times, "Some CPU, 2 CPUs", 5, steps, 1.5)
     rows = [ln for ln in block.splitlines() if ln.startswith("| ") and not ln.startswith("| model")]
     assert len(rows) == len(mt.ENTRIES)
@@ -56,7 +56,7 @@ def test_tables_have_one_row_per_entry_and_name_their_command():
     by_entry = dict(zip(mt.ENTRIES, rows))
     assert "| 0.95 s |" in by_entry["diffusion"] and "8 steps" in by_entry["diffusion"] and "--dense" in by_entry["diffusion/dense"]
     assert "| 3.0 ms |" in by_entry["fill"] and not any("student" in r for r in rows)
-    assert "`--dense --samples 4`, 8 steps" in by_entry["diffusion/dense-mean4"] and "| 2.50 s |" in by_entry["diffusion/dense-mean4"]
+    assert "`--dense --samples 4`, 8 steps" in by_entry["diffusion/dense-mean"] and "| 2.50 s |" in by_entry["diffusion/dense-mean"]
     one = mt.readme_table(_fake_results(), times, "Some CPU, 2 CPUs", 5, dict.fromkeys(steps, 1), 1.5)
     assert "diffusion (default), 1 step |" in one
     full = mt.models_markdown(_fake_results(), times, "Some CPU, 2 CPUs", ["a.bin"], (0.1, 0.2, 0.3), 60.0, 5, steps)
@@ -73,13 +73,19 @@ def test_main_refuses_a_readme_without_markers_before_scoring(tmp_path):
 
 def test_models_markdown_names_the_part_it_scored():
     times = dict.fromkeys(mt.ENTRIES, 0.5)
-    steps = dict.fromkeys(("diffusion", "diffusion/dense", "diffusion/dense-mean4"), 1)
+    steps = dict.fromkeys(("diffusion", "diffusion/dense", "diffusion/dense-mean"), 1)
     val = mt.models_markdown(_fake_results(), times, "CPU", ["v.bin"], (0.1, 0.2, 0.3), 9.0, 5, steps, part="val")
     assert "`val` part" in val and "--part val" in val and "README" not in val
+    eight = mt.models_markdown(_fake_results(), times, "CPU", ["v.bin"], (0.1, 0.2, 0.3), 9.0, 5, steps, part="val",
+                               dense_samples=8)  # fmt: skip
+    assert "--dense-samples 8" in eight and "`--dense --samples 8`" in eight
     test = mt.models_markdown(_fake_results(), times, "CPU", ["t.bin"], (0.1, 0.2, 0.3), 9.0, 5, steps)
     assert "`test` part" in test and "README" in test
 
 
 def test_a_val_table_needs_its_own_out_and_never_touches_the_readme(tmp_path, capsys):
     assert mt.main(["--part", "val", "--data-dir", str(tmp_path)]) == 2
-    assert "--part val needs --out" in capsys.readouterr().err
+    assert "need --out" in capsys.readouterr().err
+    assert mt.main(["--dense-samples", "8", "--data-dir", str(tmp_path)]) == 2  # another K never writes models.md
+    assert mt.main(["--dense-samples", "1", "--data-dir", str(tmp_path), "--out", str(tmp_path / "x.md")]) == 2
+    assert not (tmp_path / "x.md").exists()
