@@ -63,16 +63,33 @@ def curve_table(curve: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def start_hours(curve: list[dict], plans) -> float:
+    """CPU hours already spent on a second phase's starting weights: the ``cpu_hours`` of the row
+    of the campaign it started from (``init_from`` = ``campaigns/<that>/best``) at ``init_step``;
+    0 for a campaign that started from random weights (or from weights of no listed campaign)."""
+    first = curve[0] if curve else {}
+    if not first.get("init_from"):
+        return 0.0
+    origin = Path(first["init_from"]).parent.name
+    for plan in plans:
+        if plan.name == origin:
+            rows = [r for r in read_curve(plan) if r["step"] == first.get("init_step")]
+            return float(rows[0]["cpu_hours"]) if rows else 0.0
+    return 0.0
+
+
 def plot_curves(plans, path: Path) -> Path:
-    """Masked and seed depth MAE against CPU hours for each campaign, fill as a dashed line."""
+    """Masked and seed depth MAE against CPU hours for each campaign, fill as a dashed line; a
+    second phase starts at the CPU hours of the weights it started from (`start_hours`)."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
     fill = None
     for plan in plans:
         curve = read_curve(plan)
         fill = fill or _fill(curve)
+        offset = start_hours(curve, plans)
         rows = [r for r in curve if any(k.startswith("ours") for k in r["scores"])]
         for entry in sorted({k for r in rows for k in r["scores"]}):
-            pts = [(r["cpu_hours"], r["scores"][entry]) for r in rows if entry in r["scores"]]
+            pts = [(offset + r["cpu_hours"], r["scores"][entry]) for r in rows if entry in r["scores"]]
             for ax, key in zip(axes, ("masked_depth_mae_m", "seed_depth_mae_m")):
                 ax.plot([p[0] for p in pts], [p[1][key] for p in pts], marker="o", ms=3, label=f"{plan.name} {entry}")
     for ax, key, title in zip(axes, ("masked_depth_mae_m", "seed_depth_mae_m"), ("masked", "seed")):

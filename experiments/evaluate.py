@@ -415,7 +415,7 @@ def write_figures(output, out_dir: Path, spec, ratio: int, log) -> list[Path]:
             written.append(viz.save_figure(fig, fig_dir / f"steps_{protocol}.png"))
     for k, example in enumerate(output.examples):
         fig = qualitative_figure(example, output.results, spec, ratio)
-        written.append(viz.save_figure(fig, fig_dir / f"scan_{k:02d}.png", dpi=100))
+        written.append(viz.save_figure(fig, fig_dir / f"scan_{k:02d}.png", dpi=100, palette=True))
     return written
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import shlex
 import sys
 from pathlib import Path
 
@@ -91,7 +92,7 @@ def measure(models: dict, images, mask) -> dict:
             "anatomy": fill_anatomy(images, mask, spec)}
 
 
-def write(results: dict, out: Path, part: str, n_scans: int) -> None:
+def write(results: dict, out: Path, part: str, n_scans: int, command: str = "python -m experiments.noise_levels") -> None:
     fig_path = out.parent / "figures" / "x0_error_vs_noise.png"
     fig_path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 3.6), constrained_layout=True)
@@ -108,7 +109,7 @@ def write(results: dict, out: Path, part: str, n_scans: int) -> None:
     plt.close(fig)
     head = "| model | " + " | ".join(f"λ = {lam:g}" for lam in LOGSNRS) + " |"
     lines = ["# x̂0 error against noise level", "",
-             f"Made by `python -m experiments.noise_levels`; {part} part ({n_scans} scans), 4×, row offset 0, one network",
+             f"Made by `{command}`;", f"{part} part ({n_scans} scans), 4×, row offset 0, one network",
              "pass per λ with the generated pixels' residual noised (known rows clean); masked depth MAE [m] of",
              f"prior + x̂0. `fill` (a residual of zero) scores {results['fill']:.3f} m, the shipped regression model",
              f"{results['regression']:.3f} m.", "", f"![x0 error]({fig_path.relative_to(out.parent)})", "",
@@ -139,7 +140,9 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"noise_levels: {exc}", file=sys.stderr)
         return 2
-    write(results, Path(args.out), args.part, len(images))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = " ".join(["python -m experiments.noise_levels", *map(shlex.quote, argv)])
+    write(results, Path(args.out), args.part, len(images), command)
     print(Path(args.out).read_text())
     return 0
 

@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, mae = make_figure(Path(args.scan), steps=args.steps, extent=args.extent)
-    viz.save_figure(fig, out, dpi=80)
+    viz.save_figure(fig, out, dpi=80, palette=True)
     print(f"wrote {out} (masked depth MAE {mae:.3f} m, {time.perf_counter() - t0:.1f} s)")
     return 0
 

@@ -26,6 +26,7 @@ line imports `compose_dense_image` from here and should not pay for matplotlib's
 from __future__ import annotations
 
 import functools
+import io
 import math
 import os
 import types
@@ -369,18 +370,32 @@ def comparison_figure(images: Mapping[str, np.ndarray], specs, points_dict: Mapp
     return fig
 
 
-def save_figure(fig, path: Union[str, os.PathLike], *, dpi: int = 110) -> Path:
+def save_figure(fig, path: Union[str, os.PathLike], *, dpi: int = 110, palette: bool = False) -> Path:
     """Write ``fig`` to ``path`` atomically (temporary file in the same folder, then rename).
 
-    The format comes from the extension (png, pdf, svg, jpg). Returns the path.
+    The format comes from the extension (png, pdf, svg, jpg). ``palette`` (PNG only) stores 256
+    colours instead of full RGBA, about a third of the bytes, for figures kept in a repository.
+    Returns the path.
     """
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise ValueError(f"{path}: folder {folder} does not exist")
-    atomic_write(path, lambda f: fig.savefig(f, format=fmt, dpi=dpi))
+    if palette and fmt == "png":
+        atomic_write(path, lambda f: _palette_png(fig, f, dpi))
+    else:
+        atomic_write(path, lambda f: fig.savefig(f, format=fmt, dpi=dpi))
     return path
+
+
+def _palette_png(fig, f, dpi: int) -> None:
+    from PIL import Image  # matplotlib's own dependency
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    buf.seek(0)
+    Image.open(buf).convert("RGB").quantize(256).save(f, format="PNG", optimize=True)
 
 
 def figure_to_array(fig, *, dpi: Optional[int] = None) -> np.ndarray:

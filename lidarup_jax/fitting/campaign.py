@@ -473,7 +473,7 @@ def run_campaign(plan: CampaignPlan, log: Callable[[str], None] = print, handle_
     pid_path = _write_pid(wd)
     try:
         run = _Run(plan, log)
-        with TrainCheckpointer(wd / "state", keep=1) as ckpt, sigterm_flag(handle_sigterm) as flag:
+        with TrainCheckpointer(wd / "state", keep=1, inference_params=False) as ckpt, sigterm_flag(handle_sigterm) as flag:
             state = run.restore(ckpt)
             first = step = int(state.step)
             total = run.config.train.total_steps

@@ -264,10 +264,15 @@ class TrainCheckpointer:
       directory: where the step folders live (created).
       keep: how many recent checkpoints to keep.
       best_metric: name of a metric (lower is better) whose best checkpoint is kept too.
+      inference_params: also store the EMA weights as an inference bundle (the ``params`` item, so
+        that `restore_params` and ``lidarup --checkpoint`` read a step folder directly); False
+        stores only the training state (a campaign, whose ``best/`` is its inference bundle: the
+        EMA weights once, 2 MB less per commit for the ``tiny`` network).
     """
 
-    def __init__(self, directory, keep: int = 3, best_metric: str | None = None):
+    def __init__(self, directory, keep: int = 3, best_metric: str | None = None, inference_params: bool = True):
         self.directory = Path(directory)
+        self.inference_params = bool(inference_params)
         best_fn = (lambda m: float(m[best_metric])) if best_metric else None
         self._mgr = _manager(directory, max_to_keep=keep, best_fn=best_fn)
 
@@ -296,10 +301,11 @@ class TrainCheckpointer:
             "key": _key_data(state.key),
         }
         items = {
-            "params": ocp.args.StandardSave(_params_item(params)),
             "meta": ocp.args.JsonSave(_meta(params, step, extra)),
             "state": ocp.args.StandardSave(train_item),
         }
+        if self.inference_params:
+            items["params"] = ocp.args.StandardSave(_params_item(params))
         if data_state is not None:
             items["data"] = ocp.args.JsonSave(json.loads(json.dumps(data_state)))
         self._mgr.save(step, args=ocp.args.Composite(**items), metrics=metrics, force=True)

@@ -111,6 +111,19 @@ def test_save_figure_is_atomic(tmp_path, scans, monkeypatch):
         viz.save_figure(fig, tmp_path / "missing" / "x.png")
 
 
+def test_palette_png_is_smaller_and_looks_the_same(tmp_path, scans):
+    from PIL import Image
+
+    fig = viz.bev_panel({"n": scans["nuscenes"][0]})
+    full = viz.save_figure(fig, tmp_path / "full.png")
+    small = viz.save_figure(fig, tmp_path / "small.png", palette=True)
+    assert small.read_bytes()[:8] == PNG and Image.open(small).mode == "P"
+    assert small.stat().st_size < full.stat().st_size
+    a = np.asarray(Image.open(full).convert("RGB"), np.float32)
+    b = np.asarray(Image.open(small).convert("RGB"), np.float32)
+    assert a.shape == b.shape and np.abs(a - b).mean() < 2.0  # per channel, of 255
+
+
 def test_figure_to_array_and_range_image_rgb():
     fig = Figure(figsize=(2.0, 1.0), dpi=50)
     fig.add_subplot().plot([0, 1], [0, 1])

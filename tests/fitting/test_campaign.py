@@ -72,6 +72,7 @@ def test_campaign_resumes_exactly_and_keeps_one_checkpoint(tmp_path):
     status = campaign.run_campaign(campaign.load_plan(path), log=lambda m: None)
     assert status["step"] == 5 and [p["first_step"] for p in status["periods"]] == [0, 3]
     assert sorted(p.name for p in (wd / "state").iterdir() if p.name.isdigit()) == ["5"]  # only the newest state
+    assert not (wd / "state" / "5" / "params").exists()  # the EMA weights once, in best/, not twice
     assert status["cpu_hours"] > 0 and status["best"] is not None
     assert [p.name for p in (wd / "best").iterdir() if p.name.isdigit()] == [str(status["best"]["step"])]  # one step
     best = restore_params(wd / "best")
