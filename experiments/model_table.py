@@ -7,18 +7,19 @@ Entries (each as ``lidarup upsample`` runs it):
 
 * ``diffusion`` — the shipped diffusion model (``default_checkpoint_path()``), at its own step count;
 * ``diffusion/dense`` — ``--dense``: the same chain read without its predicted ray drop;
-* ``diffusion/dense-mean`` — ``--dense --samples K`` (``--dense-samples``, default 4, the count chosen
-  on validation): the mean of K such samples per pixel (where
-  most of them have a return; `lidarup_jax.diffusion.summary.summarize_samples`, rule "majority",
-  what ``lidarup upsample`` writes), the point estimate for the lowest ``masked`` error;
+* ``diffusion/dense-mean`` — ``--dense --samples K`` (``--dense-samples``, default 4, the count
+  chosen on validation): the mean of K such samples per pixel where most of them have a return
+  (`lidarup_jax.diffusion.summary.summarize_samples`, rule "majority", what ``lidarup upsample``
+  writes), the point estimate for the lowest ``masked`` error;
 * ``regression`` — ``--model regression``: the one-pass regression model, "no return" where its
   validity probability is under 0.5 (`lidarup_jax.regression.predict`);
 * ``fill`` — validity-aware linear interpolation (`lidarup_jax.diffusion.prior.column_fill`);
 * ``bilinear`` — plain bilinear interpolation of the normalised image (the paper's baseline).
 
-Accuracy: the ``test`` part (``--part val``: the validation part, which chose the step count and
-the sample count; its table goes to ``--out`` only, never to the README) of the scene split (``lidarup_jax/data/kitti_split.tsv``: whole
-drives none of the models trained or were tuned on), thinned 4x at row offset 0, scored by
+Accuracy: the ``test`` part of the scene split (``lidarup_jax/data/kitti_split.tsv``: whole
+drives none of the models trained or were tuned on; ``--part val``: the validation part, which
+chose the step and sample counts, its table written to ``--out`` only, never to the README),
+thinned 4x at row offset 0, scored by
 `lidarup_jax.evaluation.offsets.score_offsets` under both protocols (``masked``: generated
 pixels whose truth has a return; ``seed``: every pixel) with point metrics. The diffusion model
 samples with the keys ``experiments.evaluate`` gives method ``ours`` (seed 0), so every figure
@@ -267,10 +268,10 @@ def models_markdown(results: dict, times: dict, machine: str, names: list, load:
     lines += [
         "",
         f"What each entry is, as `lidarup upsample` runs it: the default is the diffusion model at its own step count ({steps['diffusion']});",
-        f"`--dense --samples {dense_samples}` is the mean of {dense_samples} such dense samples per pixel (the point estimate);",
         "`--model regression` is one network pass that leaves a pixel empty where it predicts no return",
         "(probability under 0.5); `--dense` keeps every generated point instead (a model with a validity output:",
         "the regression model, a diffusion model with a validity channel; the others are unchanged by it);",
+        f"`--dense --samples {dense_samples}` is the mean of {dense_samples} such dense samples per pixel (the point estimate);",
         "`fill` and bilinear are interpolations (`python -m experiments.evaluate --methods fill bilinear`).",
         "",
         "## Time per scan",
@@ -331,7 +332,8 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"scoring {len(names)} {args.part} scans: {', '.join(names)}", file=sys.stderr)
-    results = score_offsets(make_predict(models, spec, dense_samples=args.dense_samples), ENTRIES, images, spec, ratio=RATIO, offsets=(0,))
+    predict = make_predict(models, spec, dense_samples=args.dense_samples)
+    results = score_offsets(predict, ENTRIES, images, spec, ratio=RATIO, offsets=(0,))
     print("timing one scan per model ...", file=sys.stderr)
     times = time_entries(models, images[0][::RATIO], repeats=args.repeats, dense_samples=args.dense_samples)
     machine, seconds = cpu_name(), time.perf_counter() - t0

@@ -360,6 +360,7 @@ class _Run:
         self.settings = _settings(plan, self.config.train.batch_size)
         log(f"campaign {plan.name}: {len(names)} train scans, {len(self.val_images)} val scans; {self.config.train}")
         self.cpu_before, self.wall_before = 0.0, 0.0
+        self.init_note = {}  # a second phase's starting weights, for the curve's first row
         self.t_cpu, self.t_wall = time.process_time(), time.time()
 
     def cpu_s(self) -> float:
@@ -396,6 +397,7 @@ class _Run:
                 raise CampaignError(f"plan {self.plan.name}: init_from {path} has other {part} settings than the plan's")
         self.log(f"campaign {self.plan.name}: starting from the weights of {path}")
         self.init_note = {"init_from": self.plan.init_from, "init_step": max(list_steps(path))}
+
         def copy():  # two buffers: the train step donates both trees
             return jax.tree.map(lambda x: jnp.array(x, copy=True), start.weights)
 
@@ -403,7 +405,7 @@ class _Run:
 
     def _record_start(self) -> None:
         """A new campaign: fill's scores open the curve (step 0), so every row has its bar."""
-        row = {"step": 0, "cpu_hours": 0.0, "wall_hours": 0.0, **getattr(self, "init_note", {}),
+        row = {"step": 0, "cpu_hours": 0.0, "wall_hours": 0.0, **self.init_note,
                "scores": {"fill": fill_scores(self.val_images, self.config.image, self.plan.ratio)}}  # fmt: skip
         _append_jsonl(self.wd / "curve.jsonl", row)
 
