@@ -15,9 +15,10 @@ separately. The errors are the VAL part's depth MAE under both protocols (r0 = 0
 read from ``WORKDIR/validate_val.json`` (`experiments.distill --validate`) or ``--results``, else
 from the ``--student``'s metadata (an export copies that json's numbers), or computed on
 ``--data-dir``'s val scans (with none of these the errors are left blank). A row "reaches" the
-reference when both its masked and seed depth MAE are at most the teacher's 8-step values. If ``torch`` imports, the PyTorch twin of the same network
-(`benchmarks.torch_twin`) runs the same 8-step DDIM loop (residual over the same prior) in float32
-channels-last and under CPU bfloat16 autocast, in the same run, and the ratios are printed.
+reference when both its masked and seed depth MAE are at most the teacher's 8-step values. If
+``torch`` imports, the PyTorch twin of the same network (`benchmarks.torch_twin`) runs the same
+8-step DDIM loop (residual over the same prior) in float32 channels-last and under CPU bfloat16
+autocast, in the same run, and the ratios are printed.
 """
 
 from __future__ import annotations
