@@ -138,28 +138,33 @@ def make_predict(models: dict, spec, ratio: int = RATIO, dense_samples: int = DE
     from lidarup_jax.diffusion import sampling
     from lidarup_jax.diffusion.prior import column_fill
     from lidarup_jax.diffusion.summary import summarize_samples
+    from lidarup_jax.diffusion.validity import read_generated
     from lidarup_jax.evaluation import scan_keys
 
     from experiments.regress import offset_interpolation
 
     steps = _steps(models)
 
-    def dense_mean(gt, mask, keys):
-        """The ``--dense --samples K`` point estimate: K chains read without drops, summarised."""
-        chains = [sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys[:, k], reading="keep")
-                  for k in range(keys.shape[1])]  # fmt: skip
-        return summarize_samples(np.stack([np.asarray(c) for c in chains]), spec, rule="majority")["mean"]
+    def diffusion_entries(gt, mask, keys):
+        """K raw chains per scan (keys (B, K), as experiments.evaluate draws "ours"), read as the
+        three diffusion entries: sample 0 with and without drops, and the ``--dense --samples K``
+        point estimate (the K samples without drops, summarised as `lidarup upsample` writes them)."""
+        b, k = keys.shape
+        gt, mask = jnp.asarray(gt), jnp.asarray(mask)
+        raw = sampling.sample_inpaint(models["diffusion"], jnp.repeat(gt, k, axis=0), jnp.repeat(mask, k, axis=0),
+                                      keys.reshape(-1), steps=steps["diffusion"], reading="raw")  # fmt: skip
+        raw = raw.reshape((b, k) + raw.shape[1:])
+        known, generate = gt[:, None], mask[:, None] > 0.5
+        keep = np.asarray(read_generated(raw, known, generate, "keep"))  # (B, K, H, W, 2)
+        return {"diffusion": read_generated(raw[:, 0], known[:, 0], generate[:, 0], "drop"), "diffusion/dense": keep[:, 0],
+                "diffusion/dense-mean": summarize_samples(np.moveaxis(keep, 1, 0), spec, rule="majority")["mean"]}  # fmt: skip
 
     def predict(gt, mask, r0, scan_indices):
-        all_keys = scan_keys(0, "ours", list(scan_indices), dense_samples)  # as experiments.evaluate draws "ours"
-        keys = all_keys[:, 0]
+        keys = scan_keys(0, "ours", list(scan_indices), dense_samples)
         settings = regression.RegressionSettings(ratio=ratio)
         dense = regression.RegressionSettings(ratio=ratio, drop_threshold=0.0)
         return {
-            "diffusion": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys),
-            "diffusion/dense": sampling.inpaint(models["diffusion"], gt, mask, steps=steps["diffusion"], key=keys,
-                                                reading="keep"),  # fmt: skip
-            "diffusion/dense-mean": dense_mean(gt, mask, all_keys),
+            **diffusion_entries(gt, mask, keys),
             "regression": regression.predict_dense(models["regression"], gt, mask, settings),
             "regression/dense": regression.predict_dense(models["regression"], gt, mask, dense),
             "fill": column_fill(gt, mask, spec),

@@ -12,7 +12,6 @@ the shipped regression model (one pass, never dropping) as horizontal lines.
 from __future__ import annotations
 
 import argparse
-import functools
 import shlex
 import sys
 from pathlib import Path
@@ -27,8 +26,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 from lidarup_jax import regression  # noqa: E402
 from lidarup_jax.data.parts import load_part  # noqa: E402
 from lidarup_jax.diffusion.prior import column_fill  # noqa: E402
-from lidarup_jax.evaluation.noise_levels import depth_m, masked_depth_mae_m, x0_error_by_noise  # noqa: E402
-from lidarup_jax.geometry.projection import validity_threshold  # noqa: E402
+from lidarup_jax.evaluation.noise_levels import masked_depth_mae_m, x0_error_by_noise  # noqa: E402
+from lidarup_jax.geometry.projection import denormalize, validity_threshold  # noqa: E402
 from lidarup_jax.model.checkpoint import default_checkpoint_path, restore_params  # noqa: E402
 
 LOGSNRS = (-10.0, -5.0, -2.0, 0.0, 2.0, 5.0, 8.0, 12.0)
@@ -62,20 +61,22 @@ def fill_anatomy(images, mask, spec) -> dict:
     below (what choosing the right surface at a depth edge could reach at most)."""
     images, mask = np.asarray(images, np.float32), np.asarray(mask) > 0.5
     thr = validity_threshold(spec)
-    metres = functools.partial(depth_m, spec=spec)
+
+    def metres(img):  # (..., H, W, 2) -> depth [m], 0 where there is no return
+        return denormalize(img, spec)[0]
 
     fill = np.asarray(column_fill(images, mask.astype(np.float32), spec))
     rows = np.arange(images.shape[1])
     known_rows = np.flatnonzero(~mask[0, :, 0])
     above = known_rows[np.clip(np.searchsorted(known_rows, rows, side="right") - 1, 0, None)]
     below = known_rows[np.clip(np.searchsorted(known_rows, rows), None, len(known_rows) - 1)]
-    truth = metres(images[..., 0])
+    truth = metres(images)
     counted = mask & (images[..., 0] > thr)
     err = {name: np.abs(metres(img) - truth)[counted] for name, img in
-           (("fill", fill[..., 0]), ("above", images[..., 0][:, above]), ("below", images[..., 0][:, below]))}  # fmt: skip
+           (("fill", fill), ("above", images[:, above]), ("below", images[:, below]))}  # fmt: skip
     f = err["fill"]
     far = f / np.maximum(truth[counted], 1e-6) > 0.1
-    empty = metres(fill[..., 0])[counted] == 0.0
+    empty = metres(fill)[counted] == 0.0
     return {"fill_m": float(f.mean()), "far_pixels": float(far.mean()), "far_share": float(f[far].sum() / f.sum()),
             "empty_pixels": float(empty.mean()), "empty_share": float(f[empty].sum() / f.sum()),
             "oracle_m": float(np.minimum(f, np.minimum(err["above"], err["below"])).mean())}  # fmt: skip

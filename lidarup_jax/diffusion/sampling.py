@@ -38,7 +38,7 @@ from lidarup_jax.diffusion.keys import DEFAULT_KEY_SEED, per_sample_keys, sample
 from lidarup_jax.diffusion.masks import upsample_mask
 from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
 from lidarup_jax.diffusion.summary import filter_uncertain, summarize_samples
-from lidarup_jax.diffusion.validity import add_validity, read_validity
+from lidarup_jax.diffusion.validity import add_validity, read_generated
 from lidarup_jax.model.denoiser import denoise_cached, precompute_coord_term, precompute_winograd_planes
 from lidarup_jax.model.params import ModelParams
 
@@ -177,8 +177,8 @@ def sample_inpaint(params: ModelParams, x_known, mask, keys, *, steps: int, nois
     x, trajectory = jax.lax.scan(body, x, (logsnr[:-1], logsnr[1:], jnp.arange(1, steps + 1) if noises is None else noises[1:]))
     # known pixels: x_known exactly (no prior, no clamp: the last blend already put them there)
     x = jnp.where(generate, compose(x, prior, clamp=cfg.clamp_output), x_known)
-    if params.config.model.validity_channel and reading != "raw":
-        x = jnp.where(generate, read_validity(x, reading), x_image)
+    if reading != "raw":
+        x = read_generated(x, x_image, generate, reading)
     return (x, trajectory) if return_trajectory else x
 
 

@@ -9,7 +9,9 @@ reflectance; no return = (-1, -1)):
 * `read_validity` turns a (B, H, W, 3) sample into an image: reading ``"drop"`` says "no return"
   where the validity channel is below 0 (what the ``seed`` protocol rewards: the sensor's look,
   ray drop included), ``"keep"`` ignores it and keeps every surface (what ``masked`` rewards: a
-  dense cloud).
+  dense cloud);
+* `read_generated` reads one raw chain (``sample_inpaint(..., reading="raw")``) on its generated
+  pixels and keeps the known ones exactly, so that one chain gives both readings.
 
 Under the l1_x0 objective the validity estimate is trained with an L1 error against ±1, whose
 minimiser is the more likely of the two: the reading drops a pixel when a return is less likely
@@ -22,7 +24,7 @@ import jax.numpy as jnp
 
 from lidarup_jax.geometry.projection import validity_threshold
 
-__all__ = ["READINGS", "add_validity", "read_validity"]
+__all__ = ["READINGS", "add_validity", "read_validity", "read_generated"]
 
 READINGS = ("drop", "keep")
 
@@ -44,3 +46,22 @@ def read_validity(image3, reading: str = "drop"):
     if reading == "keep":
         return image
     return jnp.where(image3[..., 2:3] < 0.0, -1.0, image)
+
+
+def read_generated(raw, known, generate, reading: str = "drop"):
+    """An image from a raw sample: ``read_validity(raw, reading)`` where ``generate`` is true,
+    ``known`` (the input image, exactly) elsewhere.
+
+    Args:
+      raw: (..., H, W, 3) sample with its validity channel, or (..., H, W, 2) of a model without
+        one (returned unchanged: it has one reading).
+      known: (..., H, W, 2) the image whose known pixels the result keeps.
+      generate: (..., H, W) or (..., H, W, 1) bool, the generated pixels.
+    Returns (..., H, W, 2).
+    """
+    if raw.shape[-1] == 2:
+        return raw
+    generate = jnp.asarray(generate)
+    if generate.ndim == raw.ndim - 1:
+        generate = generate[..., None]
+    return jnp.where(generate, read_validity(raw, reading), known)

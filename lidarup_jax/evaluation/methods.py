@@ -36,6 +36,7 @@ import numpy as np
 
 from lidarup_jax.diffusion.prior import column_fill
 from lidarup_jax.diffusion.summary import filter_uncertain, summarize_samples
+from lidarup_jax.diffusion.validity import read_generated
 from lidarup_jax.evaluation import baselines
 from lidarup_jax.evaluation.inputs import generated_mask
 from lidarup_jax.evaluation.keys import KEY_TAGS
@@ -176,16 +177,16 @@ def _ours_predict(batch: Batch, settings, params) -> dict:
     out = {}
     for steps in settings.steps:
         t0 = time.perf_counter()
-        samples = sample_ours(
+        raw = sample_ours(  # one chain per sample, read with and without drops (`read_generated`)
             params, batch.padded(batch.gt), batch.padded(batch.indices), steps, ratio=settings.ratio, seed=settings.seed,
-            num_samples=settings.samples,
+            num_samples=settings.samples, reading="raw",
         )[:nb]  # fmt: skip
-        out.update(_summaries(f"ours@{steps}", samples, time.perf_counter() - t0, batch, settings))
+        gt, generated = batch.gt[:, None], batch.generated[:, None]
+        seconds = time.perf_counter() - t0
+        samples = np.asarray(read_generated(raw, gt, generated, "drop"))
+        out.update(_summaries(f"ours@{steps}", samples, seconds, batch, settings))
         if settings.keep_reading:
-            t0 = time.perf_counter()
-            kept = sample_ours(params, batch.padded(batch.gt), batch.padded(batch.indices), steps, ratio=settings.ratio,
-                               seed=settings.seed, reading="keep")[:nb]  # fmt: skip
-            out[f"ours@{steps}/keep"] = Prediction(kept[:, 0], time.perf_counter() - t0)
+            out[f"ours@{steps}/keep"] = Prediction(np.asarray(read_generated(raw, gt, generated, "keep"))[:, 0], seconds)
     return out
 
 

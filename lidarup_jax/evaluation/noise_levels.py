@@ -14,8 +14,6 @@ its residual there is worse than predicting zero.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,26 +21,20 @@ import numpy as np
 from lidarup_jax.diffusion import schedule
 from lidarup_jax.diffusion.prior import compose, compute_prior, residual, residual_clip
 from lidarup_jax.diffusion.validity import add_validity
-from lidarup_jax.geometry.projection import validity_threshold
+from lidarup_jax.geometry.projection import denormalize, validity_threshold
 from lidarup_jax.model.denoiser import denoise
 from lidarup_jax.model.params import ModelParams
 
-__all__ = ["depth_m", "masked_depth_mae_m", "x0_error_by_noise"]
-
-
-def depth_m(depth, spec) -> np.ndarray:
-    """Normalised depth -> metres, 0 m where there is no return (at or below the validity threshold)."""
-    depth = np.asarray(depth, np.float32)
-    return np.where(depth > validity_threshold(spec), np.power(spec.max_depth + 1.0, (depth + 1.0) * 0.5) - 1.0, 0.0)
+__all__ = ["masked_depth_mae_m", "x0_error_by_noise"]
 
 
 def masked_depth_mae_m(pred, gt, mask, spec) -> float:
     """Mean |depth error| [m] over generated pixels (``mask`` (B, H, W) > 0.5) whose truth has a
-    return; a predicted pixel without a return counts as 0 m (as the ``masked`` protocol)."""
+    return; a predicted pixel without a return counts as 0 m (as the ``masked`` protocol). Depth in
+    metres is `lidarup_jax.geometry.projection.denormalize`'s."""
     pred, gt = np.asarray(pred, np.float32), np.asarray(gt, np.float32)
-    metres = functools.partial(depth_m, spec=spec)
     counted = (np.asarray(mask) > 0.5) & (gt[..., 0] > validity_threshold(spec))
-    return float(np.abs(metres(pred[..., 0]) - metres(gt[..., 0]))[counted].mean())
+    return float(np.abs(denormalize(pred[..., :2], spec)[0] - denormalize(gt[..., :2], spec)[0])[counted].mean())
 
 
 @jax.jit

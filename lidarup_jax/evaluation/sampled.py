@@ -34,7 +34,7 @@ def _ours_batch(params, known, mask, keys, *, steps: int, reading: str = "drop")
     b, k = keys.shape
     x, m, kk = _flat(known, mask, keys)
     out = sampling.sample_inpaint(params, x, m, kk, steps=steps, reading=reading)  # each sample's noise: its own key
-    return out.reshape((b, k) + known.shape[1:])
+    return out.reshape((b, k) + out.shape[1:])  # (B, K, H, W, C): C = 3 for a raw validity-channel sample
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "resamples", "jump"))
@@ -63,9 +63,10 @@ def sample_ours(params, gt, scan_indices, steps: int, *, ratio: int, seed: int =
       gt: (B, H, W, 2) normalised ground-truth images (only the kept rows are read).
       scan_indices: (B,) ints, each scan's index in its source (keys; see the module docstring).
       steps: reverse steps; ratio: row factor; seed: base seed; num_samples: K;
-      reading: "drop" or "keep" for a model with a validity channel (`sampling.upsample`).
+      reading: "drop" or "keep" for a model with a validity channel (`sampling.upsample`), or
+        "raw" for its (…, 3) samples with the validity channel (`validity.read_generated`).
     Returns:
-      (B, K, H, W, 2) float32 numpy samples; kept rows equal `gt` exactly.
+      (B, K, H, W, 2) float32 numpy samples ((B, K, H, W, 3) raw); kept rows equal `gt` exactly.
     """
     gt = np.asarray(gt, np.float32)
     _check_model(params, gt, "sample_ours", "the 'ours'")

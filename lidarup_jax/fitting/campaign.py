@@ -45,7 +45,7 @@ from lidarup_jax.data import splits
 from lidarup_jax.data.parts import load_part
 from lidarup_jax.diffusion import sampling
 from lidarup_jax.diffusion.prior import column_fill
-from lidarup_jax.diffusion.validity import read_validity
+from lidarup_jax.diffusion.validity import read_generated
 from lidarup_jax.diffusion.training import (
     TrainState,
     diffusion_loss,
@@ -228,12 +228,12 @@ def _validation(params, images, plan: CampaignPlan) -> dict:
 
     def predict(gt, mask, r0, scan_indices):
         keys = scan_keys(plan.seed, "ours", list(scan_indices))[:, 0]
-        gt, generate = jnp.asarray(gt), jnp.asarray(mask)[..., None] > 0.5
+        gt, generate = jnp.asarray(gt), jnp.asarray(mask) > 0.5
         out = {}
         for s in plan.eval_steps:  # one chain per step count, read both ways
             raw = sampling.sample_inpaint(params, gt, jnp.asarray(mask), keys, steps=s, reading="raw")
             for r in readings:
-                out[_entry(s, r)] = jnp.where(generate, read_validity(raw, r), gt) if raw.shape[-1] == 3 else raw
+                out[_entry(s, r)] = read_generated(raw, gt, generate, r)
         return out
 
     res = score_offsets(predict, names, images, params.config.image, ratio=plan.ratio, offsets=(0,), point_metrics=True)

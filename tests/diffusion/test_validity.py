@@ -10,7 +10,7 @@ import pytest
 from helpers import micro_config
 from lidarup_jax.diffusion import sampling, training
 from lidarup_jax.diffusion.prior import column_fill
-from lidarup_jax.diffusion.validity import add_validity, read_validity
+from lidarup_jax.diffusion.validity import add_validity, read_generated, read_validity
 from lidarup_jax.model.config import ModelConfig
 from lidarup_jax.model.denoiser import init_params
 from lidarup_jax.regression import is_regression_model
@@ -128,3 +128,18 @@ def test_raw_reading_is_both_readings_from_one_chain():
     for reading in ("drop", "keep"):
         direct = sampling.sample_inpaint(params, images, mask, keys, steps=2, reading=reading)
         np.testing.assert_array_equal(np.asarray(jnp.where(gen, read_validity(raw, reading), images)), np.asarray(direct))
+        np.testing.assert_array_equal(np.asarray(read_generated(raw, images, mask > 0.5, reading)), np.asarray(direct))
+
+
+def test_read_generated_keeps_known_pixels_and_passes_two_channels_through():
+    known = jnp.full((1, 2, 3, 2), 0.25)
+    raw = jnp.stack([jnp.full((1, 2, 3), 0.5), jnp.full((1, 2, 3), 0.5), jnp.array([[[1.0, -1.0, 1.0]] * 2])], axis=-1)
+    generate = jnp.array([[[True, True, False], [False, False, False]]])
+    drop = np.asarray(read_generated(raw, known, generate, "drop"))
+    np.testing.assert_array_equal(drop[0, 0, :, 0], [0.5, -1.0, 0.25])  # generated: read; known: kept
+    np.testing.assert_array_equal(drop[0, 1], np.full((3, 2), 0.25))
+    np.testing.assert_array_equal(np.asarray(read_generated(raw, known, generate[..., None], "keep"))[0, 0, :, 0], [0.5, 0.5, 0.25])
+    two = raw[..., :2]
+    assert read_generated(two, known, generate, "drop") is two  # a model without a validity channel: one reading
+    with pytest.raises(ValueError, match="unknown validity reading"):
+        read_generated(raw, known, generate, "sometimes")
