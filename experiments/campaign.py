@@ -32,6 +32,7 @@ from lidarup_jax.fitting.campaign import (
     export_best,
     load_plan,
     run_campaign,
+    running_pid,
     work_dir,
 )
 
@@ -52,16 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _pid(plan) -> int | None:
-    path = work_dir(plan) / PID_FILE
-    if not path.exists():
-        return None
-    text = path.read_text().strip()
-    return int(text) if text.isdigit() and Path(f"/proc/{text}").exists() else None
-
-
 def start(plan, log=print) -> int:
-    running = _pid(plan)
+    running = running_pid(plan)
     if running:
         log(f"{plan.name}: already running as PID {running}")
         return 0
@@ -74,8 +67,8 @@ def start(plan, log=print) -> int:
                                 cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
     deadline = time.time() + START_WAIT_S
     while time.time() < deadline:
-        if _pid(plan):
-            log(f"{plan.name}: training in the background as PID {_pid(plan)} (log: {wd / 'log.txt'})")
+        if running_pid(plan):
+            log(f"{plan.name}: training in the background as PID {running_pid(plan)} (log: {wd / 'log.txt'})")
             return 0
         if proc.poll() is not None:
             log(f"{plan.name}: the training process exited with status {proc.returncode}; see {wd / 'log.txt'}")
@@ -86,7 +79,7 @@ def start(plan, log=print) -> int:
 
 
 def stop(plan, log=print) -> int:
-    pid = _pid(plan)
+    pid = running_pid(plan)
     if pid is None:
         log(f"{plan.name}: not running")
         return 0
@@ -105,7 +98,7 @@ def stop(plan, log=print) -> int:
 def _status_lines(plan) -> list[str]:
     s = campaign_status(plan)
     lines = [f"{s['name']}: step {s['step']}, {s['cpu_hours']:.2f} CPU hours, {len(s['periods'])} period(s) ended, "
-             + (f"running as PID {s['running_pid']}" if _pid(plan) else "not running")]  # fmt: skip
+             + (f"running as PID {s['running_pid']}" if s["running_pid"] else "not running")]  # fmt: skip
     for label in ("last", "best"):
         row = s[label]
         if row:

@@ -64,7 +64,8 @@ from lidarup_jax.model.config import Config, config_from_dict, config_to_dict, l
 from lidarup_jax.regression import RegressionSettings, draw_batch
 
 __all__ = ["CampaignPlan", "CampaignError", "load_plan", "work_dir", "build_config", "campaign_train_step",
-           "read_curve", "best_entry", "best_score", "fill_scores", "campaign_status", "run_campaign", "export_best", "PID_FILE"]  # fmt: skip
+           "read_curve", "best_entry", "best_score", "fill_scores", "campaign_status", "running_pid", "run_campaign",
+           "export_best", "PID_FILE"]  # fmt: skip
 
 PID_FILE = "RUNNING.pid"
 SCORE_KEY = "masked_depth_mae_m"  # what "best on validation" means (`best_score`)
@@ -296,14 +297,13 @@ def _best(curve: list[dict], plan: CampaignPlan) -> Optional[dict]:
 
 
 def campaign_status(plan: CampaignPlan) -> dict:
-    """Where the campaign stands: step, CPU hours, running PID, last and best validation rows,
-    and the periods so far."""
+    """Where the campaign stands: step, CPU hours, running PID (`running_pid`), last and best
+    validation rows, and the periods so far."""
     wd = work_dir(plan)
     curve = read_curve(plan)
     periods_path = wd / "periods.jsonl"
     periods = [json.loads(x) for x in periods_path.read_text().splitlines() if x.strip()] if periods_path.exists() else []
-    pid_path = wd / PID_FILE
-    pid = int(pid_path.read_text().strip() or 0) if pid_path.exists() else None
+    pid = running_pid(plan)
     # a running period has not written its line yet: its validations say how far it got
     step = max([p["last_step"] for p in periods[-1:]] + [r["step"] for r in curve[-1:]] + [0])
     cpu = max([p["cpu_hours_total"] for p in periods[-1:]] + [r["cpu_hours"] for r in curve[-1:]] + [0.0])
@@ -454,12 +454,23 @@ def _stop_reason(plan: CampaignPlan, run: _Run, step: int, total: int, flag: dic
     return None
 
 
+def _live_pid(wd: Path) -> Optional[int]:
+    path = wd / PID_FILE
+    text = path.read_text().strip() if path.exists() else ""
+    return int(text) if text.isdigit() and Path(f"/proc/{text}").exists() else None
+
+
+def running_pid(plan: CampaignPlan) -> Optional[int]:
+    """The PID in the work directory's ``RUNNING.pid`` while that process lives; None when there
+    is no file, or it names no running process (a killed run's stale file)."""
+    return _live_pid(work_dir(plan))
+
+
 def _write_pid(wd: Path) -> Path:
+    other = _live_pid(wd)
+    if other is not None and other != os.getpid():
+        raise CampaignError(f"{wd}: already running as PID {other} (stop it first)")
     pid_path = wd / PID_FILE
-    if pid_path.exists():
-        other = pid_path.read_text().strip()
-        if other.isdigit() and Path(f"/proc/{other}").exists() and int(other) != os.getpid():
-            raise CampaignError(f"{wd}: already running as PID {other} (stop it first)")
     _write_text(pid_path, f"{os.getpid()}\n")
     return pid_path
 

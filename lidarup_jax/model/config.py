@@ -11,8 +11,8 @@ Named configurations (``load_config(name)``):
   resolution on azimuth crops and runs at full 64×1024 width: a residual model on the
   ``column_fill`` prior, x0-prediction with the L1 objective (so the untrained model samples
   the prior), ray drop out of the loss, DDIM (docs/QUALITY.md measures each; the shipped
-  model of 2026-12 was trained with v-prediction and the squared error: its own stored config
-  says so).
+  diffusion model adds a validity channel and half its samples at t = 1, the campaign plan
+  ``campaigns/x0l1v.json``: its own stored config says so).
 * ``"r2dm"`` — R2DM's unconditional model (loss over every pixel, as R2DM; see
   ``TrainConfig.unconditional_loss``), for the RePaint baseline.
 """

@@ -118,6 +118,11 @@ def test_a_running_campaign_is_not_started_twice(tmp_path):
     with pytest.raises(campaign.CampaignError, match="already running"):
         campaign.run_campaign(plan, log=lambda m: None)
     assert (wd / campaign.PID_FILE).read_text() == "1\n"  # the other run's file is left alone
+    assert campaign.running_pid(plan) == 1 and campaign.campaign_status(plan)["running_pid"] == 1
+    (wd / campaign.PID_FILE).write_text("999999999\n")  # a killed run's stale file names no process
+    assert campaign.running_pid(plan) is None and campaign.campaign_status(plan)["running_pid"] is None
+    (wd / campaign.PID_FILE).write_text("garbage")
+    assert campaign.running_pid(plan) is None
 
 
 def test_changed_train_settings_are_refused_on_resume(tmp_path):
